@@ -1,0 +1,1 @@
+"""The wheelmesh processes: each module or sub-package is one service or client."""

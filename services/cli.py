@@ -1,0 +1,53 @@
+"""`wheelmesh <command>`: one console script for every service and client.
+
+Each command lives in its own module exposing `add_arguments(parser)` and
+`run(args) -> exit status`; only the chosen command's module is imported, so
+`wheelmesh odometry` never loads PyBullet.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from shared.params import ParamsError
+from shared.service import ConfigError, setup_logging
+from shared.zenoh_session import ZenohConfigError
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "sim": ("services.sim.service", "the PyBullet simulator: wheel commands in; clock, joints, truth out"),
+    "odometry": ("services.odometry", "odometry estimator: joint states in; odom and odom->base_link out"),
+}
+
+
+def build_parser(command: str | None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="wheelmesh",
+        description="A differential-drive robot stack as a mesh of processes over Eclipse Zenoh.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, (module, summary) in COMMANDS.items():
+        command_parser = sub.add_parser(name, help=summary, description=summary)
+        if name == command:
+            importlib.import_module(module).add_arguments(command_parser)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    command = next((arg for arg in argv if not arg.startswith("-")), None)
+    parser = build_parser(command if command in COMMANDS else None)
+    args = parser.parse_args(argv)
+    setup_logging(getattr(args, "log_level", None))
+    run = importlib.import_module(COMMANDS[args.command][0]).run
+    try:
+        return run(args)
+    except (ConfigError, ParamsError, ZenohConfigError) as exc:
+        parser.exit(2, f"wheelmesh {args.command}: error: {exc}\n")
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

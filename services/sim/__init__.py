@@ -1,0 +1,1 @@
+"""The PyBullet simulator service: physics, world, robot model and the sim clock."""

@@ -1,0 +1,114 @@
+"""Key expressions: every key of the mesh lives under `wheelmesh/<robot>/`."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+ROOT = "wheelmesh"
+DEFAULT_ROBOT = "diffbot"
+_CHUNK = re.compile(r"^[A-Za-z0-9_.-]+$")
+
+
+@dataclass(frozen=True)
+class Keys:
+    """All key expressions of one robot. Build once per service: `Keys(args.robot)`."""
+
+    robot: str = DEFAULT_ROBOT
+
+    def __post_init__(self) -> None:
+        if not _CHUNK.match(self.robot):
+            raise ValueError(
+                f"robot name {self.robot!r} must be one key chunk of letters, digits, '_', '.' or '-'"
+            )
+
+    @property
+    def prefix(self) -> str:
+        return f"{ROOT}/{self.robot}"
+
+    def _key(self, suffix: str) -> str:
+        return f"{self.prefix}/{suffix}"
+
+    # streams
+    @property
+    def everything(self) -> str:
+        return self._key("**")
+
+    @property
+    def clock(self) -> str:
+        return self._key("clock")
+
+    @property
+    def joint_states(self) -> str:
+        return self._key("joint_states")
+
+    @property
+    def ground_truth(self) -> str:
+        return self._key("ground_truth")
+
+    @property
+    def cmd_wheels(self) -> str:
+        return self._key("cmd/wheels")
+
+    @property
+    def odom(self) -> str:
+        return self._key("odom")
+
+    @property
+    def tf_odom_base_link(self) -> str:
+        return self._key("tf/odom/base_link")
+
+    @property
+    def controller_status(self) -> str:
+        return self._key("controller/status")
+
+    @property
+    def marker_added(self) -> str:
+        return self._key("markers/added")
+
+    # queryables
+    @property
+    def sim_info(self) -> str:
+        return self._key("sim/info")
+
+    @property
+    def sim_reset(self) -> str:
+        return self._key("sim/reset")
+
+    @property
+    def odom_reset(self) -> str:
+        return self._key("odom/reset")
+
+    @property
+    def odom_pose(self) -> str:
+        return self._key("odom/pose")
+
+    @property
+    def markers(self) -> str:
+        return self._key("markers")
+
+    @property
+    def markers_mark(self) -> str:
+        return self._key("markers/mark")
+
+    @property
+    def controller_goals(self) -> str:
+        return self._key("controller/goals")
+
+    def stats(self, service: str) -> str:
+        return self._key(f"{service}/stats")
+
+    # lockstep
+    @property
+    def lockstep_participants(self) -> str:
+        return self._key("lockstep/participants/*")
+
+    def lockstep_participant(self, name: str) -> str:
+        return self._key(f"lockstep/participants/{name}")
+
+    @property
+    def lockstep_acks(self) -> str:
+        return self._key("lockstep/ack/*")
+
+    def lockstep_ack(self, name: str) -> str:
+        return self._key(f"lockstep/ack/{name}")

@@ -1,0 +1,129 @@
+"""Differential-drive kinematics and odometry: pure math, no I/O, no middleware.
+
+Conventions: REP-103 (x forward, y left, yaw counter-clockwise), SI units, wheel angles
+and rates in rad and rad/s, positive when the wheel drives the robot forward.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+# Below this heading change a step is integrated as a straight line: the exact arc
+# formula divides by dtheta and loses precision long before it reaches zero.
+STRAIGHT_STEP_EPS = 1e-6
+
+
+@dataclass(frozen=True)
+class WheelGeometry:
+    radius_left: float  # m
+    radius_right: float  # m
+    separation: float  # m, between the wheels' contact points
+
+    @classmethod
+    def symmetric(cls, radius: float, separation: float) -> WheelGeometry:
+        return cls(radius, radius, separation)
+
+
+def wrap_angle(theta: float) -> float:
+    """Wrap to [-pi, pi)."""
+    return (theta + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def wheel_rates_to_twist(geometry: WheelGeometry, left: float, right: float) -> tuple[float, float]:
+    """Wheel rates (rad/s) -> body twist (v m/s, omega rad/s)."""
+    v_left = left * geometry.radius_left
+    v_right = right * geometry.radius_right
+    return (v_right + v_left) / 2.0, (v_right - v_left) / geometry.separation
+
+
+def twist_to_wheel_rates(geometry: WheelGeometry, v: float, omega: float) -> tuple[float, float]:
+    """Body twist (v m/s, omega rad/s) -> wheel rates (left, right) in rad/s."""
+    half_track = omega * geometry.separation / 2.0
+    return (v - half_track) / geometry.radius_left, (v + half_track) / geometry.radius_right
+
+
+def integrate_arc(
+    x: float, y: float, theta: float, distance: float, dtheta: float
+) -> tuple[float, float, float]:
+    """Move a pose along a circular arc of length `distance` turning by `dtheta`.
+
+    Exact for constant wheel speeds over the step; a straight step (midpoint heading)
+    when |dtheta| is too small for the arc formula.
+    """
+    if abs(dtheta) < STRAIGHT_STEP_EPS:
+        heading = theta + dtheta / 2.0
+        return x + distance * math.cos(heading), y + distance * math.sin(heading), theta + dtheta
+    radius = distance / dtheta
+    new_theta = theta + dtheta
+    return (
+        x + radius * (math.sin(new_theta) - math.sin(theta)),
+        y - radius * (math.cos(new_theta) - math.cos(theta)),
+        new_theta,
+    )
+
+
+class ArcOdometry:
+    """Dead reckoning from wheel encoder positions, integrated on the exact arc.
+
+    The first sample only sets the encoder baseline. Each later sample moves the pose by
+    the arc the two wheel displacements describe, and derives the twist from the same
+    displacements over the elapsed sim time (robust to sampling jitter, unlike reading
+    the instantaneous wheel velocities).
+    """
+
+    def __init__(self, geometry: WheelGeometry):
+        self.geometry = geometry
+        self.x = self.y = self.theta = 0.0  # theta is continuous, not wrapped
+        self.v = self.omega = 0.0
+        self.distance = 0.0
+        self._last: tuple[int, float, float] | None = None  # stamp_ns, left, right
+
+    def reset(self, x: float = 0.0, y: float = 0.0, theta: float = 0.0) -> None:
+        """Set the pose; the next encoder sample becomes the new baseline."""
+        self.x, self.y, self.theta = x, y, theta
+        self.v = self.omega = 0.0
+        self.distance = 0.0
+        self._last = None
+
+    def update(self, stamp_ns: int, left_position: float, right_position: float) -> bool:
+        """Feed one encoder sample (rad). Returns False if it only set the baseline."""
+        last = self._last
+        self._last = (stamp_ns, left_position, right_position)
+        if last is None:
+            return False
+        last_stamp, last_left, last_right = last
+        ds_left = (left_position - last_left) * self.geometry.radius_left
+        ds_right = (right_position - last_right) * self.geometry.radius_right
+        distance = (ds_right + ds_left) / 2.0
+        dtheta = (ds_right - ds_left) / self.geometry.separation
+        self.x, self.y, self.theta = integrate_arc(self.x, self.y, self.theta, distance, dtheta)
+        self.distance += abs(distance)
+        dt = (stamp_ns - last_stamp) * 1e-9
+        if dt > 0.0:
+            self.v, self.omega = distance / dt, dtheta / dt
+        return True
+
+    @property
+    def heading(self) -> float:
+        """Yaw wrapped to [-pi, pi)."""
+        return wrap_angle(self.theta)
+
+
+class EulerVelocityOdometry:
+    """The seed's method, kept for comparison: Euler steps on sampled wheel velocities.
+
+    x += v cos(theta) dt, y += v sin(theta) dt, theta += omega dt, theta wrapped,
+    with v and omega from whatever wheel velocities were last received.
+    """
+
+    def __init__(self, geometry: WheelGeometry):
+        self.geometry = geometry
+        self.x = self.y = self.theta = 0.0
+        self.v = self.omega = 0.0
+
+    def step(self, dt: float, left_rate: float, right_rate: float) -> None:
+        self.v, self.omega = wheel_rates_to_twist(self.geometry, left_rate, right_rate)
+        self.x += self.v * math.cos(self.theta) * dt
+        self.y += self.v * math.sin(self.theta) * dt
+        self.theta = wrap_angle(self.theta + self.omega * dt)

@@ -1,0 +1,218 @@
+"""The wire contract: one msgspec Struct per message that crosses the mesh.
+
+Every payload is a msgpack map (field name -> value), so any msgpack decoder can read
+it without this package. Units are SI (m, s, rad, rad/s); frames follow REP-103
+(x forward, y left, yaw counter-clockwise) and REP-105 (`odom` -> `base_link`).
+Stamps are integer nanoseconds of *sim* time in `stamp_ns`; nothing here carries
+wall-clock time except where a field says so.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated
+
+import msgspec
+
+StampNs = Annotated[int, msgspec.Meta(ge=0, description="sim time, integer nanoseconds")]
+
+
+class Message(msgspec.Struct, forbid_unknown_fields=False):
+    """Base of every wire message: a msgpack map on the wire; unknown fields are ignored
+    so that newer senders can add fields without breaking older receivers."""
+
+
+# --- streams published every control period by the simulator -------------------------
+
+
+class Clock(Message):
+    stamp_ns: StampNs
+    tick: int = 0  # control tick counter since the sim started
+
+
+class JointStates(Message):
+    stamp_ns: StampNs
+    name: list[str]
+    position: list[float]  # rad, continuous (not wrapped)
+    velocity: list[float]  # rad/s
+
+
+class GroundTruth(Message):
+    """The simulator's true pose of `base_link` in the world frame."""
+
+    stamp_ns: StampNs
+    x: float
+    y: float
+    theta: float  # yaw, rad, wrapped to [-pi, pi]
+    v: float  # forward speed along the robot's x axis, m/s
+    omega: float  # yaw rate, rad/s
+
+
+class WheelCommand(Message):
+    """Both wheels in one message, so they always start and stop together."""
+
+    left: float  # rad/s
+    right: float  # rad/s
+    stamp_ns: StampNs = 0  # sim time the sender acted on
+
+
+# --- odometry --------------------------------------------------------------------------
+
+
+class Odometry(Message):
+    stamp_ns: StampNs
+    x: float
+    y: float
+    theta: float  # yaw, rad, wrapped to [-pi, pi)
+    quaternion: tuple[float, float, float, float]  # (x, y, z, w) of the yaw rotation
+    v: float
+    omega: float
+    distance: float = 0.0  # path length integrated since the last reset, m
+    frame_id: str = "odom"
+    child_frame_id: str = "base_link"
+
+
+class Transform(Message):
+    stamp_ns: StampNs
+    parent_frame: str
+    child_frame: str
+    translation: tuple[float, float, float]
+    rotation: tuple[float, float, float, float]  # (x, y, z, w)
+
+
+class Pose2D(Message):
+    x: float = 0.0
+    y: float = 0.0
+    theta: float = 0.0
+
+
+# --- simulator services ----------------------------------------------------------------
+
+
+class Box(Message):
+    name: str
+    center: tuple[float, float, float]
+    size: tuple[float, float, float]  # full extents, m
+
+
+class NominalRobot(Message):
+    radius: float
+    separation: float
+
+
+class SimInfo(Message):
+    robot: str
+    physics_hz: float
+    control_hz: float
+    pacing: str
+    realtime_factor: float
+    command_timeout_s: float
+    nominal: NominalRobot
+    boxes: list[Box]
+    course: list[tuple[float, float]]  # the corners of the seed's rectangle, CCW
+    joints: list[str]
+
+
+class ResetRequest(Message):
+    """Put the robot (sim) or the estimate (odometry) at this pose; default the origin."""
+
+    x: float = 0.0
+    y: float = 0.0
+    theta: float = 0.0
+
+
+class ResetReply(Message):
+    stamp_ns: StampNs
+    x: float
+    y: float
+    theta: float
+
+
+class ErrorReply(Message):
+    error: str
+
+
+class ServiceStats(Message):
+    """What a service has received and skipped, per key, since it started."""
+
+    service: str
+    received: dict[str, int]
+    malformed: dict[str, int]
+
+
+# --- markers ---------------------------------------------------------------------------
+
+
+class MarkRequest(Message):
+    stamp_ns: StampNs | None = None  # the sim time to mark; default: the latest known
+    label: str = ""
+
+
+class Marker(Message):
+    index: int
+    stamp_ns: StampNs
+    label: str
+    odom: Pose2D | None
+    truth: Pose2D | None
+
+
+class MarkerList(Message):
+    markers: list[Marker]
+
+
+# --- controller ------------------------------------------------------------------------
+
+
+class Goal(Message):
+    """A target in the robot's own frame at the moment the goal starts (seed Part 2)."""
+
+    x: float
+    y: float
+    theta: float = 0.0  # final heading change after arriving, rad
+
+
+class GoalsRequest(Message):
+    goals: list[Goal]
+    label: str = ""
+
+
+class GoalsReply(Message):
+    accepted: int
+    queue_length: int
+    goals_total: int
+
+
+class ControllerStatus(Message):
+    stamp_ns: StampNs
+    mode: str
+    queue_length: int  # actions still waiting, not counting the current one
+    current_action: str  # "idle" or e.g. "FORWARD 2.50s @3.00rad/s"
+    goals_done: int
+    goals_total: int
+    actions_done: int
+    left: float  # the wheel command sent this tick, rad/s
+    right: float
+
+
+# --- lockstep --------------------------------------------------------------------------
+
+
+class TickAck(Message):
+    """A lockstep participant has finished everything it does for the tick at `stamp_ns`.
+
+    `commanded` says it published a `cmd/wheels` stamped with this tick: the sim then
+    also waits for that command, since Zenoh keeps order per key, not across keys.
+    """
+
+    stamp_ns: StampNs
+    participant: str
+    commanded: bool = False
+
+
+def yaw_to_quaternion(theta: float) -> tuple[float, float, float, float]:
+    """(x, y, z, w) of a rotation by `theta` about +z."""
+    return (0.0, 0.0, math.sin(theta / 2.0), math.cos(theta / 2.0))
+
+
+def quaternion_to_yaw(x: float, y: float, z: float, w: float) -> float:
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))

@@ -1,0 +1,158 @@
+"""The simulator and the odometry as real processes, driven over Zenoh by the test.
+
+The sim runs in lockstep and the test joins it as a participant (LockstepWheelDriver),
+so a command of 4 s is applied for exactly 240 control ticks whatever the machine's load.
+Odometry tolerance against ground truth: 2 mm and 0.005 rad over these short runs (the
+sphere-contact wheels roll without measurable slip at 1 rad/s; see physics.py).
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+
+import msgspec
+import pytest
+import zenoh
+from conftest import Mesh, wait_for
+
+from services.wheel_driver import LockstepWheelDriver
+from shared.kinematics import wrap_angle
+from shared.messages import ServiceStats, SimInfo, WheelCommand
+
+pytestmark = pytest.mark.integration
+
+ODOM_POSITION_TOL = 0.002  # m
+ODOM_HEADING_TOL = 0.005  # rad
+
+
+def driver_for(mesh: Mesh, **kwargs) -> LockstepWheelDriver:
+    driver = LockstepWheelDriver(mesh.bus, mesh.keys, timeout=20.0, **kwargs)
+    driver.start()
+    return driver
+
+
+def test_straight_at_one_rad_per_second_for_four_seconds_moves_about_020_m(mesh: Mesh):
+    mesh.start_sim()
+    mesh.start("odometry")
+    driver = driver_for(mesh, with_odometry=True)
+    segment = driver.drive(1.0, 1.0, 4.0)
+    truth_dx = segment.end.truth.x - segment.start.truth.x
+    assert segment.ticks == 240  # 4 s at the default 60 Hz control rate
+    assert truth_dx == pytest.approx(0.20, abs=0.005)  # seed: x' = w r dt = 0.2 m
+    assert abs(segment.end.truth.y - segment.start.truth.y) < 0.002
+    odom_dx = segment.end.odom.x - segment.start.odom.x
+    assert odom_dx == pytest.approx(truth_dx, abs=ODOM_POSITION_TOL)
+
+
+def test_opposite_wheel_speeds_turn_by_two_w_r_dt_over_l(mesh: Mesh):
+    mesh.start_sim()
+    mesh.start("odometry")
+    driver = driver_for(mesh, with_odometry=True)
+    segment = driver.drive(-1.0, 1.0, 4.0)
+    turned = wrap_angle(segment.end.truth.theta - segment.start.truth.theta)
+    assert turned == pytest.approx(2 * 1.0 * 0.05 * 4.0 / 0.32, abs=0.02)  # 1.25 rad, seed Table 2
+    drift = math.hypot(segment.end.truth.x - segment.start.truth.x, segment.end.truth.y - segment.start.truth.y)
+    assert drift < 0.005  # it spins in place
+    odom_turned = wrap_angle(segment.end.odom.theta - segment.start.odom.theta)
+    assert odom_turned == pytest.approx(turned, abs=ODOM_HEADING_TOL)
+
+
+def test_odometry_tracks_ground_truth_over_mixed_motion(mesh: Mesh):
+    mesh.start_sim()
+    mesh.start("odometry")
+    driver = driver_for(mesh, with_odometry=True)
+    start = driver.snapshot()
+    for left, right, seconds in [(3.0, 3.0, 3.0), (-0.5, 0.5, 5.0), (2.0, 3.0, 4.0), (3.0, 3.0, 2.0)]:
+        end = driver.drive(left, right, seconds).end
+    # Express the truth in the frame where odometry started (both start at the same pose).
+    c, s = math.cos(start.truth.theta), math.sin(start.truth.theta)
+    dx, dy = end.truth.x - start.truth.x, end.truth.y - start.truth.y
+    truth_local = (c * dx + s * dy, -s * dx + c * dy, wrap_angle(end.truth.theta - start.truth.theta))
+    odom_local = (end.odom.x - start.odom.x, end.odom.y - start.odom.y, wrap_angle(end.odom.theta - start.odom.theta))
+    assert math.hypot(truth_local[0], truth_local[1]) > 1.0  # it really went somewhere
+    assert math.hypot(odom_local[0] - truth_local[0], odom_local[1] - truth_local[1]) < 4 * ODOM_POSITION_TOL
+    assert abs(wrap_angle(odom_local[2] - truth_local[2])) < ODOM_HEADING_TOL
+
+
+def test_command_timeout_stops_the_wheels(mesh: Mesh):
+    mesh.start_sim("--command-timeout", "0.5")
+    driver = driver_for(mesh)
+    driver.command(3.0, 3.0)  # one command, then only acknowledgements
+    driver.next_tick()
+    moving = driver.snapshot()
+    assert min(moving.joints.velocity) > 0.5
+    for _ in range(60):  # 1 s of sim time without a command
+        driver.lockstep.ack(driver.clock.stamp_ns)
+        driver.next_tick()
+    stopped = driver.snapshot()
+    assert max(abs(v) for v in stopped.joints.velocity) < 0.05
+    travelled = stopped.truth.x - moving.truth.x
+    assert 0.05 < travelled < 0.15  # about 0.5 s at 0.15 m/s, then it stopped
+
+
+def test_garbage_on_the_command_key_is_counted_and_the_sim_keeps_running(mesh: Mesh):
+    mesh.start_sim()
+    driver = driver_for(mesh)
+    session = mesh.bus.session
+    session.put(mesh.keys.cmd_wheels, b"\xc1 not msgpack", congestion_control=zenoh.CongestionControl.BLOCK)
+    session.put(mesh.keys.cmd_wheels, msgspec.msgpack.encode({"left": "fast", "right": 1.0}),
+                congestion_control=zenoh.CongestionControl.BLOCK)
+    driver.hold(30)
+    stats = mesh.bus.request(mesh.keys.stats("sim"), None, ServiceStats)
+    assert stats.malformed.get(mesh.keys.cmd_wheels) == 2
+    driver.command(1.0, 1.0)
+    driver.next_tick()
+    assert mesh.services["sim"].alive()
+    assert stats.received.get(mesh.keys.cmd_wheels, 0) >= 1  # the driver's own commands
+
+
+def test_a_plain_zenoh_client_reads_the_wire_format_without_this_project(mesh: Mesh):
+    mesh.start_sim()
+    mesh.start("odometry")  # the only lockstep participant: the sim runs at its pace
+    seen: dict[str, dict] = {}
+    config = zenoh.Config()
+    config.insert_json5("connect/endpoints", f'["{mesh.endpoint}"]')
+    config.insert_json5("scouting/multicast/enabled", "false")
+    with zenoh.open(config) as session:
+        subscriber = session.declare_subscriber(
+            "wheelmesh/diffbot/**",
+            lambda sample: seen.__setitem__(str(sample.key_expr), msgspec.msgpack.decode(sample.payload.to_bytes())),
+        )
+        wait_for(lambda: {"wheelmesh/diffbot/odom", "wheelmesh/diffbot/ground_truth",
+                          "wheelmesh/diffbot/joint_states"} <= seen.keys(), timeout=20, what="all streams")
+        subscriber.undeclare()
+    assert {"stamp_ns", "x", "y", "theta", "v", "omega"} <= seen["wheelmesh/diffbot/odom"].keys()
+    assert {"stamp_ns", "x", "y", "theta", "v", "omega"} <= seen["wheelmesh/diffbot/ground_truth"].keys()
+    joints = seen["wheelmesh/diffbot/joint_states"]
+    assert joints["name"] == ["left_wheel_joint", "right_wheel_joint"]
+    assert len(joints["position"]) == len(joints["velocity"]) == 2
+    assert isinstance(joints["stamp_ns"], int)
+
+
+def test_sim_info_describes_the_world(mesh: Mesh):
+    mesh.start_sim()
+    info = wait_for(lambda: _try_info(mesh), timeout=20, what="sim/info")
+    assert info.physics_hz == 240 and info.control_hz == 60
+    assert len(info.boxes) == 3
+    for box in info.boxes:  # every box inside the seed's rectangle x in [-2.9, 0], y in [0, 3.75]
+        assert -2.9 < box.center[0] - box.size[0] / 2 and box.center[0] + box.size[0] / 2 < 0
+        assert 0 < box.center[1] - box.size[1] / 2 and box.center[1] + box.size[1] / 2 < 3.75
+    assert info.nominal.radius == 0.05 and info.nominal.separation == 0.32
+
+
+def _try_info(mesh: Mesh) -> SimInfo | None:
+    try:
+        return mesh.bus.request(mesh.keys.sim_info, None, SimInfo, timeout=1.0)
+    except Exception:
+        return None
+
+
+def test_sim_and_odometry_stop_cleanly_on_sigterm(mesh: Mesh):
+    sim = mesh.start_sim()
+    odometry = mesh.start("odometry")
+    wait_for(lambda: "lockstep participant joined: odometry" in sim.output, timeout=20, what="odometry to join")
+    assert odometry.stop(signal.SIGTERM) == 0
+    wait_for(lambda: "participant left: odometry" in sim.output, timeout=10, what="odometry to leave")
+    assert sim.stop(signal.SIGTERM) == 0
+    assert "session closed" in sim.output and "session closed" in odometry.output
