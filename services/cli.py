@@ -18,6 +18,11 @@ from shared.zenoh_session import ZenohConfigError
 COMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("services.sim.service", "the PyBullet simulator: wheel commands in; clock, joints, truth out"),
     "odometry": ("services.odometry", "odometry estimator: joint states in; odom and odom->base_link out"),
+    "controller": ("services.controller", "wheel controller: goals in; wheel commands out (open or closed loop)"),
+    "markers": ("services.markers", "marker recorder: the seed's mark_position, every marker kept"),
+    "up": ("services.launcher", "start every service as its own process and supervise them"),
+    "mission": ("services.mission", "client: drive the seed's laps around the boxes, print Table 3"),
+    "demo": ("services.demo", "the main job: up + mission boxes --laps 10 + clean shutdown"),
 }
 
 

@@ -45,27 +45,42 @@ class BadRequest(ValueError):
 
 @dataclass
 class QueryEvent:
-    """A query waiting in a service's inbox to be answered on the service's thread."""
+    """A query waiting in a service's inbox to be answered on the service's thread.
+
+    `answer()` runs the handler and replies; a service that must wait before it can
+    answer keeps the event and calls `reply()` or `reply_error()` later.
+    """
 
     bus: Bus
     query: zenoh.Query
     request_type: type[Message] | None
     handler: Callable[[Any], Message]
 
+    def request(self) -> Any:
+        """The decoded request; raises BadRequest."""
+        return self.bus.decode_request(self.query, self.request_type)
+
     def answer(self) -> None:
-        key = str(self.query.key_expr)
         try:
-            request = self.bus.decode_request(self.query, self.request_type)
-            reply = self.handler(request)
-            self.query.reply(self.query.key_expr, encode(reply), encoding=MSGPACK)
+            self.reply(self.handler(self.request()))
         except BadRequest as exc:
-            log.warning("bad request on %s: %s", key, exc)
-            self.query.reply_err(encode(ErrorReply(error=str(exc))), encoding=MSGPACK)
+            log.warning("bad request on %s: %s", self.query.key_expr, exc)
+            self.reply_error(str(exc))
         except Exception as exc:  # a bug in a handler must not take the service down
-            log.exception("query handler for %s failed", key)
-            self.query.reply_err(encode(ErrorReply(error=f"internal error: {exc}")), encoding=MSGPACK)
+            log.exception("query handler for %s failed", self.query.key_expr)
+            self.reply_error(f"internal error: {exc}")
+
+    def reply(self, message: Message) -> None:
+        try:
+            self.query.reply(self.query.key_expr, encode(message), encoding=MSGPACK)
         finally:
             self.query.drop()  # finalise now so the querier is not left waiting
+
+    def reply_error(self, text: str) -> None:
+        try:
+            self.query.reply_err(encode(ErrorReply(error=text)), encoding=MSGPACK)
+        finally:
+            self.query.drop()
 
 
 class Bus:

@@ -166,14 +166,14 @@ class MarkerList(Message):
 class Goal(Message):
     """A target in the robot's own frame at the moment the goal starts (seed Part 2)."""
 
-    x: float
-    y: float
-    theta: float = 0.0  # final heading change after arriving, rad
+    x: float  # m, ahead
+    y: float  # m, to the left
+    theta: float = 0.0  # final heading in the same frame, rad (counter-clockwise)
+    label: str = ""  # carried into the marker recorded after the goal's drive
 
 
 class GoalsRequest(Message):
     goals: list[Goal]
-    label: str = ""
 
 
 class GoalsReply(Message):

@@ -31,10 +31,10 @@ def setup_logging(level: str | None = None) -> None:
     logging.basicConfig(level=level, format=LOG_FORMAT)
 
 
-def add_service_arguments(parser: argparse.ArgumentParser) -> None:
+def add_service_arguments(parser: argparse.ArgumentParser, *, zenoh_mode_flag: bool = True) -> None:
     parser.add_argument("--robot", default=DEFAULT_ROBOT, help="robot name, the key prefix wheelmesh/<robot>/")
     parser.add_argument("--log-level", default=None, help="DEBUG, INFO, WARNING (default: $WHEELMESH_LOG or INFO)")
-    add_zenoh_arguments(parser)
+    add_zenoh_arguments(parser, mode_flag=zenoh_mode_flag)
 
 
 class ServiceContext:

@@ -24,9 +24,12 @@ class ZenohConfigError(ValueError):
     """The Zenoh flags or config file cannot be used; the message says why."""
 
 
-def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
+def add_zenoh_arguments(parser: argparse.ArgumentParser, *, mode_flag: bool = True) -> None:
+    """The zenoh-python example flags. `--zenoh-mode` always works; `-m/--mode` too unless
+    the command uses `--mode` for itself (the controller's open/closed loop)."""
     group = parser.add_argument_group("zenoh")
-    group.add_argument("--mode", "-m", choices=MODES, help="session mode (default: peer)")
+    names = ("--zenoh-mode", "--mode", "-m") if mode_flag else ("--zenoh-mode",)
+    group.add_argument(*names, dest="mode", choices=MODES, help="session mode (default: peer)")
     group.add_argument(
         "--connect", "-e", action="append", default=None, metavar="ENDPOINT",
         help=f"endpoint to connect to, repeatable (default for services: {DEFAULT_ENDPOINT})",

@@ -29,7 +29,10 @@ class TrueRobot:
     radius_left: float = NOMINAL_RADIUS
     radius_right: float = NOMINAL_RADIUS
     separation: float = NOMINAL_SEPARATION
-    wheel_torque_limit: float = 2.0  # N m per wheel motor
+    # N m per wheel motor. Measured on the square of 4 x (90 deg, 2.5 m): up to 0.15 N m
+    # the wheels never slip (odometry within 0.3 mm of truth); from 0.2 N m on the
+    # start-up impulse makes them slip and odometry drifts by centimetres per lap.
+    wheel_torque_limit: float = 0.1
     wheel_friction: float = 1.0
     chassis_mass: float = 2.0  # kg
     wheel_mass: float = 0.2  # kg

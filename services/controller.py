@@ -1,0 +1,178 @@
+"""`wheelmesh controller`: goals in; wheel commands every tick out.
+
+On every sim tick (the `clock`) it asks the GoalExecutor (shared/goal_executor.py) for
+the wheel rates of the coming control period, publishes them on `cmd/wheels` stamped with
+the tick, publishes `controller/status`, and acknowledges the tick for lockstep. Time is
+sim time from the clock, never the wall clock. In closed loop it acts on the odometry of
+the same tick. After each FORWARD it calls `markers/mark`, as the seed's controller
+called `/mark_position`. Goals arrive on the queryable `controller/goals`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import queue
+import time
+
+from shared.bus import BadRequest, Bus, QueryEvent, RequestError
+from shared.goal_executor import CLOSED_LOOP, MODES, OPEN_LOOP, Finished, GoalExecutor
+from shared.inverse_kinematics import DRIVE_WHEEL_SPEED, ROTATE_WHEEL_SPEED, GoalError, validate_goal
+from shared.keys import Keys
+from shared.lockstep import LockstepParticipant
+from shared.messages import (
+    Clock,
+    ControllerStatus,
+    GoalsReply,
+    GoalsRequest,
+    Marker,
+    MarkRequest,
+    Odometry,
+    WheelCommand,
+)
+from shared.params import ParamsError, load_params
+from shared.service import ConfigError, ServiceContext, add_service_arguments
+
+log = logging.getLogger("wheelmesh.controller")
+MAX_GOALS_PER_REQUEST = 10_000
+ODOM_RECOVER_AFTER_S = 0.5  # wall s: then ask odometry for its latest pose
+ODOM_GIVE_UP_AFTER_S = 10.0  # wall s: then act on the latest pose we have
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_service_arguments(parser, zenoh_mode_flag=False)  # --mode is ours; Zenoh's is --zenoh-mode
+    parser.add_argument("--mode", dest="control_mode", choices=MODES, default=OPEN_LOOP,
+                        help="open-loop: the seed's timed actions; closed-loop: steer on odometry")
+    parser.add_argument("--params", metavar="FILE.toml|PRESET", default=None,
+                        help="believed geometry and gains k_f, k_r: a calibration file, 'nominal' or 'seed'")
+    parser.add_argument("--drive-wheel-speed", type=float, default=DRIVE_WHEEL_SPEED, help="rad/s")
+    parser.add_argument("--rotate-wheel-speed", type=float, default=ROTATE_WHEEL_SPEED, help="rad/s")
+    parser.add_argument("--no-markers", action="store_true", help="do not call markers/mark after each FORWARD")
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        params = load_params(args.params)
+    except ParamsError as exc:
+        raise ConfigError(str(exc)) from exc
+    for flag in ("drive_wheel_speed", "rotate_wheel_speed"):
+        if not 0 < getattr(args, flag) <= 50:
+            raise ConfigError(f"--{flag.replace('_', '-')} must be in (0, 50] rad/s")
+    executor = GoalExecutor(params, mode=args.control_mode, drive_wheel_speed=args.drive_wheel_speed,
+                            rotate_wheel_speed=args.rotate_wheel_speed)
+    with ServiceContext(args, "controller") as ctx:
+        ControllerService(ctx, executor, mark=not args.no_markers).run()
+    return 0
+
+
+class ControllerService:
+    def __init__(self, ctx: ServiceContext, executor: GoalExecutor, *, mark: bool = True):
+        self.ctx = ctx
+        self.bus: Bus = ctx.bus
+        self.keys: Keys = ctx.keys
+        self.executor = executor
+        self.mark = mark
+        self.last_tick = -1
+        self.pending_tick: Clock | None = None
+        self.odom: Odometry | None = None
+        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.command_pub = self.bus.publisher(self.keys.cmd_wheels)
+        self.status_pub = self.bus.publisher(self.keys.controller_status)
+        self.bus.subscribe_to(self.keys.clock, Clock, self.inbox)
+        self.bus.subscribe_to(self.keys.odom, Odometry, self.inbox)
+        self.bus.serve(self.keys.controller_goals, GoalsRequest, self._on_goals, self.inbox)
+        ctx.serve_stats(self.inbox)
+        self.lockstep = LockstepParticipant(self.bus, self.keys, "controller")
+        log.info("mode %s, k_f %.5f, k_r %.5f", executor.mode, executor.params.k_f, executor.params.k_r)
+
+    def run(self) -> None:
+        while not self.ctx.stop.is_set():
+            if self.pending_tick is not None:
+                clock, self.pending_tick = self.pending_tick, None
+                self._on_tick(clock)
+                continue
+            try:
+                self._handle(self.inbox.get(timeout=0.1))
+            except queue.Empty:
+                continue
+
+    def _handle(self, event: object) -> None:
+        if isinstance(event, Clock):
+            # A repeat is for a late joiner, not for us. Outside lockstep, if we fall
+            # behind, only the newest tick is worth a command.
+            if event.tick > self.last_tick:
+                self.last_tick = event.tick
+                self.pending_tick = event
+        elif isinstance(event, Odometry):
+            if self.odom is None or event.stamp_ns >= self.odom.stamp_ns:
+                self.odom = event
+        elif isinstance(event, QueryEvent):
+            event.answer()
+
+    def _on_tick(self, clock: Clock) -> None:
+        pose = None
+        if self.executor.mode == CLOSED_LOOP:
+            odom = self._odometry_at(clock.stamp_ns)
+            pose = None if odom is None else (odom.x, odom.y, odom.theta)
+        if pose is None and self.executor.mode == CLOSED_LOOP and not self.executor.idle:
+            left, right, finished = 0.0, 0.0, []  # no odometry yet: hold still
+        else:
+            left, right, finished = self.executor.step(clock.stamp_ns, pose)
+        self.command_pub.put(WheelCommand(left=left, right=right, stamp_ns=clock.stamp_ns))
+        self.status_pub.put(ControllerStatus(
+            stamp_ns=clock.stamp_ns, mode=self.executor.mode, queue_length=self.executor.queue_length,
+            current_action=self.executor.current, goals_done=self.executor.goals_done,
+            goals_total=self.executor.goals_total, actions_done=self.executor.actions_done,
+            left=left, right=right,
+        ))
+        for event in finished:
+            self._on_finished(event)
+        self.lockstep.ack(clock.stamp_ns, commanded=True)
+
+    def _odometry_at(self, stamp_ns: int) -> Odometry | None:
+        """The odometry of this tick, waiting for it (it comes from another process)."""
+        start = time.monotonic()
+        recovered = False
+        while self.odom is None or self.odom.stamp_ns < stamp_ns:
+            waited = time.monotonic() - start
+            if waited > ODOM_GIVE_UP_AFTER_S or self.ctx.stop.is_set():
+                log.warning("no odometry for sim time %.3f s: acting on the latest", stamp_ns * 1e-9)
+                return self.odom
+            if waited > ODOM_RECOVER_AFTER_S and not recovered:
+                # A sample published while a new peer link came up can miss us.
+                recovered = True
+                try:
+                    self._handle(self.bus.request(self.keys.odom_pose, None, Odometry, timeout=1.0))
+                except RequestError:
+                    pass
+                continue
+            try:
+                self._handle(self.inbox.get(timeout=0.05))
+            except queue.Empty:
+                continue
+        return self.odom
+
+    def _on_finished(self, event: Finished) -> None:
+        log.info("%s done (goal %d%s) at %.3f s", event.kind, event.goal_index,
+                 f", {event.label}" if event.label else "", event.stamp_ns * 1e-9)
+        if event.kind == "FORWARD" and self.mark:
+            try:
+                self.bus.request(self.keys.markers_mark, MarkRequest(stamp_ns=event.stamp_ns, label=event.label),
+                                 Marker, timeout=3.0)
+            except RequestError as exc:
+                log.warning("could not record a marker: %s", exc)
+
+    def _on_goals(self, request: GoalsRequest) -> GoalsReply:
+        if not request.goals:
+            raise BadRequest("no goals given")
+        if len(request.goals) > MAX_GOALS_PER_REQUEST:
+            raise BadRequest(f"{len(request.goals)} goals in one request; at most {MAX_GOALS_PER_REQUEST}")
+        try:
+            for index, goal in enumerate(request.goals):
+                validate_goal(goal, index)
+        except GoalError as exc:
+            raise BadRequest(f"{exc}; no goal was queued") from exc
+        self.executor.add_goals(request.goals)
+        log.info("queued %d goal(s); %d in total", len(request.goals), self.executor.goals_total)
+        return GoalsReply(accepted=len(request.goals), queue_length=self.executor.queue_length,
+                          goals_total=self.executor.goals_total)

@@ -1,0 +1,77 @@
+"""`wheelmesh demo`: the main job. `up` + `mission boxes --laps 10` + a clean shutdown.
+
+Starts every service in lockstep (as fast as the mesh allows, deterministic), runs the
+seed's ten laps around the boxes, prints Table 3 and the per-lap figures, writes
+`summary.json` beside the logs, markers and recording in `runs/<timestamp>/`, stops
+every service and exits 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import threading
+
+from services.launcher import Mesh, ServiceDied, add_mesh_arguments, mesh_options
+from services.mission import BoxesMission, print_report, write_summary
+from shared.service import ConfigError
+
+log = logging.getLogger("wheelmesh.demo")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_mesh_arguments(parser)
+    parser.add_argument("--laps", type=int, default=10, help="laps around the boxes (default 10)")
+    parser.add_argument("--timeout", type=float, default=3600.0, help="wall seconds before giving up")
+
+
+def run(args: argparse.Namespace) -> int:
+    if not 1 <= args.laps <= 1000:
+        raise ConfigError("--laps must be between 1 and 1000")
+    options = mesh_options(args)
+    stop = threading.Event()
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda *_: stop.set())
+    mesh = Mesh(options)
+    mesh.start()
+    status = 1
+    try:
+        info = mesh.wait_ready()
+        print(f"wheelmesh demo: {', '.join(mesh.services)} up ({info.pacing}); "
+              f"{args.laps} laps, {options.control_mode}; run directory {options.run_dir}", flush=True)
+        mission = BoxesMission(mesh.bus, mesh.keys, stop=stop)
+        watchdog = threading.Thread(target=_watch, args=(mesh, stop), daemon=True)
+        watchdog.start()
+        summary = mission.run(args.laps, timeout=args.timeout)
+        if summary is not None:
+            summary["params"] = options.params or "nominal"
+            path = write_summary(summary, options.run_dir)
+            print_report(summary)
+            print(f"\nwrote {path}; logs, markers.jsonl{' and mission.rrd' if options.record else ''} "
+                  f"in {options.run_dir}")
+            status = 0
+        else:
+            status = 130
+    except ServiceDied as exc:
+        log.error("%s", exc)
+    except (RuntimeError, TimeoutError) as exc:
+        log.error("%s", exc)
+    finally:
+        stop.set()
+        statuses = mesh.stop()
+    failed = {name: code for name, code in statuses.items() if code != 0}
+    if failed and status == 0:
+        log.error("services did not stop cleanly: %s", failed)
+        status = 1
+    return status
+
+
+def _watch(mesh: Mesh, stop: threading.Event) -> None:
+    """Stop the mission if a service dies under it."""
+    while not stop.wait(0.5):
+        try:
+            mesh.check_alive()
+        except ServiceDied as exc:
+            log.error("%s; stopping", exc)
+            stop.set()

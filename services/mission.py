@@ -1,0 +1,268 @@
+"""`wheelmesh mission boxes --laps N`: the seed's Part 4, ten laps around the boxes.
+
+Resets the robot and the odometry to the origin, sends four goals per lap (turn left,
+then drive 3.75 m, 2.9 m, 3.75 m, 2.9 m), shows progress, waits until the controller is
+idle, then prints the seed's Table 3 (initial and final pose, true and odometry) and
+per-lap figures from the markers the controller recorded after each drive, and writes
+`summary.json` (other tools read it: keep its fields stable).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import queue
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from shared.bus import Bus
+from shared.keys import Keys
+from shared.kinematics import wrap_angle
+from shared.messages import (
+    ControllerStatus,
+    Goal,
+    GoalsReply,
+    GoalsRequest,
+    GroundTruth,
+    Marker,
+    MarkerList,
+    Odometry,
+    Pose2D,
+    ResetReply,
+    ResetRequest,
+)
+from shared.pose_history import PoseHistory
+from shared.service import ConfigError, ServiceContext, add_service_arguments
+
+SEED_LEGS = (3.75, 2.9, 3.75, 2.9)  # m, each after a 90-degree left turn
+SETTLE_S = 0.5  # sim s after the last goal before the final pose is taken
+SEED_TABLE3 = {"true": Pose2D(x=-0.44, y=-0.29, theta=-0.31), "odom": Pose2D(x=-3.22, y=0.33, theta=1.43)}
+
+
+def boxes_goals(laps: int) -> list[Goal]:
+    """The seed's goals, as poses in the robot frame: (0, leg, pi/2) = turn left, drive."""
+    return [
+        Goal(x=0.0, y=leg, theta=math.pi / 2, label=f"lap {lap} leg {leg_index}")
+        for lap in range(1, laps + 1)
+        for leg_index, leg in enumerate(SEED_LEGS, 1)
+    ]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_service_arguments(parser)
+    parser.add_argument("course", choices=("boxes",), help="boxes: the seed's rectangle around the boxes")
+    parser.add_argument("--laps", type=int, default=10, help="laps around the boxes (default 10, as the seed)")
+    parser.add_argument("--run-dir", type=Path, default=Path("."), help="where summary.json is written")
+    parser.add_argument("--timeout", type=float, default=3600.0, help="wall seconds before giving up")
+
+
+def run(args: argparse.Namespace) -> int:
+    if not 1 <= args.laps <= 1000:
+        raise ConfigError("--laps must be between 1 and 1000")
+    with ServiceContext(args, "mission") as ctx:
+        summary = BoxesMission(ctx.bus, ctx.keys, stop=ctx.stop).run(args.laps, timeout=args.timeout)
+    if summary is None:
+        return 130
+    write_summary(summary, args.run_dir)
+    print_report(summary)
+    return 0
+
+
+def pose_dict(pose: Pose2D) -> dict[str, float]:
+    return {"x": pose.x, "y": pose.y, "theta": pose.theta}
+
+
+def pose_error(a: Pose2D, b: Pose2D) -> tuple[float, float]:
+    return math.hypot(a.x - b.x, a.y - b.y), abs(wrap_angle(a.theta - b.theta))
+
+
+@dataclass
+class _Instant:
+    stamp_ns: int
+    true: Pose2D
+    odom: Pose2D
+
+
+class BoxesMission:
+    def __init__(self, bus: Bus, keys: Keys, *, stop: threading.Event | None = None,
+                 progress=lambda line: print(line, file=sys.stderr, flush=True)):
+        self.bus = bus
+        self.keys = keys
+        self.stop = stop or threading.Event()
+        self.progress = progress
+        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.truth = PoseHistory()
+        self.odom = PoseHistory()
+        self.status: ControllerStatus | None = None
+        bus.subscribe_to(keys.ground_truth, GroundTruth, self.inbox)
+        bus.subscribe_to(keys.odom, Odometry, self.inbox)
+        bus.subscribe_to(keys.controller_status, ControllerStatus, self.inbox)
+
+    def _drain(self, timeout: float = 0.05) -> None:
+        try:
+            event = self.inbox.get(timeout=timeout)
+        except queue.Empty:
+            return
+        while True:
+            if isinstance(event, GroundTruth):
+                self.truth.add(event.stamp_ns, event.x, event.y, event.theta)
+            elif isinstance(event, Odometry):
+                self.odom.add(event.stamp_ns, event.x, event.y, event.theta)
+            elif isinstance(event, ControllerStatus):
+                if self.status is None or event.stamp_ns >= self.status.stamp_ns:
+                    self.status = event
+            try:
+                event = self.inbox.get_nowait()
+            except queue.Empty:
+                return
+
+    def _wait(self, condition, what: str, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while not condition():
+            if self.stop.is_set():
+                return False
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"mission: timed out after {timeout:g} s waiting for {what}")
+            self._drain()
+        return True
+
+    def _instant_after(self, stamp_ns: int, timeout: float) -> _Instant | None:
+        """Truth and odometry of one tick at or after `stamp_ns`."""
+        found: list[int] = []
+
+        def both() -> bool:
+            common = [s for s in self.odom.poses if s >= stamp_ns and s in self.truth]
+            if common:
+                found.append(common[0])
+            return bool(common)
+
+        if not self._wait(both, "odometry and ground truth", timeout):
+            return None
+        stamp = found[-1]
+        return _Instant(stamp, self.truth.poses[stamp], self.odom.poses[stamp])
+
+    def run(self, laps: int, *, timeout: float = 3600.0) -> dict | None:
+        if not self._wait(lambda: self.status is not None, "the controller's status", 30.0):
+            return None
+        if self.status.current_action != "idle":
+            raise RuntimeError("the controller is busy with other goals; wait for it or restart it")
+        markers_before = len(self.bus.request(self.keys.markers, None, MarkerList, timeout=5.0).markers)
+        reset = self.bus.request(self.keys.sim_reset, ResetRequest(), ResetReply, timeout=10.0)
+        self.bus.request(self.keys.odom_reset, ResetRequest(), Odometry, timeout=10.0)
+        # The odometry reset only takes effect with its next sample: start after it.
+        initial = self._instant_after(max(reset.stamp_ns, self.odom.latest_stamp or 0) + 1, 30.0)
+        if initial is None:
+            return None
+        goals = boxes_goals(laps)
+        reply = self.bus.request(self.keys.controller_goals, GoalsRequest(goals=goals), GoalsReply, timeout=10.0)
+        target_total = reply.goals_total
+        wall_start, sim_start = time.monotonic(), initial.stamp_ns
+        last_report = wall_start
+
+        def done() -> bool:
+            nonlocal last_report
+            s = self.status
+            if time.monotonic() - last_report > 1.0:
+                last_report = time.monotonic()
+                self._report_progress(s, target_total - len(goals), len(goals), wall_start, sim_start)
+            return s.goals_done >= target_total and s.current_action == "idle"
+
+        if not self._wait(done, f"{len(goals)} goals", timeout):
+            return None
+        settle_from = self.status.stamp_ns + int(SETTLE_S * 1e9)
+        final = self._instant_after(settle_from, 30.0)
+        if final is None:
+            return None
+        wall = time.monotonic() - wall_start
+        markers = self.bus.request(self.keys.markers, None, MarkerList, timeout=5.0).markers[markers_before:]
+        return summarise(laps, initial, final, markers, self.status.mode, wall)
+
+    def _report_progress(self, status: ControllerStatus, first_goal: int, goals: int,
+                         wall_start: float, sim_start: int) -> None:
+        done = status.goals_done - first_goal
+        sim = (status.stamp_ns - sim_start) * 1e-9
+        wall = time.monotonic() - wall_start
+        lap = min(done // len(SEED_LEGS) + 1, goals // len(SEED_LEGS))
+        self.progress(f"lap {lap}/{goals // len(SEED_LEGS)}  goals {done}/{goals}  "
+                      f"sim {sim:7.1f} s  wall {wall:6.1f} s  x{sim / wall if wall > 0 else 0:5.1f} real time  "
+                      f"{status.current_action}")
+
+
+def summarise(laps: int, initial: _Instant, final: _Instant, markers: list[Marker], mode: str,
+              wall_s: float) -> dict:
+    start = initial.true
+    lap_rows = []
+    for marker in markers:
+        if marker.label.endswith(f"leg {len(SEED_LEGS)}") and marker.odom and marker.truth:
+            odom_error, heading_error = pose_error(marker.odom, marker.truth)
+            from_start, _ = pose_error(marker.truth, start)
+            lap_rows.append({
+                "lap": int(marker.label.split()[1]),
+                "sim_time_s": (marker.stamp_ns - initial.stamp_ns) * 1e-9,
+                "true": pose_dict(marker.truth),
+                "odom": pose_dict(marker.odom),
+                "odom_error_m": odom_error,
+                "odom_heading_error_rad": heading_error,
+                "true_distance_from_start_m": from_start,
+            })
+    sim_s = (final.stamp_ns - initial.stamp_ns) * 1e-9
+    odom_error, odom_heading_error = pose_error(final.odom, final.true)
+    true_from_start, true_heading_from_start = pose_error(final.true, initial.true)
+    path = laps * 2 * sum(SEED_LEGS[:2])
+    return {
+        "course": "boxes",
+        "laps": lap_rows,
+        "laps_requested": laps,
+        "mode": mode,
+        "initial": {"true": pose_dict(initial.true), "odom": pose_dict(initial.odom)},
+        "final": {"true": pose_dict(final.true), "odom": pose_dict(final.odom)},
+        "closure": {
+            "true_distance_from_start_m": true_from_start,
+            "true_heading_from_start_rad": true_heading_from_start,
+            "odom_error_m": odom_error,
+            "odom_heading_error_rad": odom_heading_error,
+            "path_length_m": path,
+            "true_distance_from_start_percent_of_path": 100.0 * true_from_start / path,
+            "odom_error_percent_of_path": 100.0 * odom_error / path,
+        },
+        "markers": len(markers),
+        "sim_time_s": sim_s,
+        "wall_time_s": wall_s,
+        "realtime_factor": sim_s / wall_s if wall_s > 0 else None,
+    }
+
+
+def write_summary(summary: dict, run_dir: Path) -> Path:
+    run_dir.mkdir(parents=True, exist_ok=True)
+    path = run_dir / "summary.json"
+    path.write_text(json.dumps(summary, indent=2) + "\n")
+    return path
+
+
+def print_report(summary: dict) -> None:
+    i, f, c = summary["initial"], summary["final"], summary["closure"]
+    print(f"\nTable 3 - start and end poses after {summary['laps_requested']} laps ({summary['mode']})")
+    print(f"{'pose':<9}{'x_real':>9}{'y_real':>9}{'th_real':>9}{'x_odom':>9}{'y_odom':>9}{'th_odom':>9}")
+    for name, row in (("initial", i), ("final", f)):
+        t, o = row["true"], row["odom"]
+        print(f"{name:<9}{t['x']:>9.3f}{t['y']:>9.3f}{t['theta']:>9.3f}{o['x']:>9.3f}{o['y']:>9.3f}{o['theta']:>9.3f}")
+    s = SEED_TABLE3
+    print(f"{'seed':<9}{s['true'].x:>9.2f}{s['true'].y:>9.2f}{s['true'].theta:>9.2f}"
+          f"{s['odom'].x:>9.2f}{s['odom'].y:>9.2f}{s['odom'].theta:>9.2f}")
+    if summary["laps"]:
+        print(f"\n{'lap':>4}{'sim s':>9}{'odom-true m':>13}{'odom-true rad':>15}{'true-start m':>14}")
+        for lap in summary["laps"]:
+            print(f"{lap['lap']:>4}{lap['sim_time_s']:>9.1f}{lap['odom_error_m']:>13.4f}"
+                  f"{lap['odom_heading_error_rad']:>15.4f}{lap['true_distance_from_start_m']:>14.4f}")
+    print(f"\nthe robot ended {c['true_distance_from_start_m']:.4f} m and "
+          f"{math.degrees(c['true_heading_from_start_rad']):.2f} deg from its start "
+          f"({c['true_distance_from_start_percent_of_path']:.2f} % of {c['path_length_m']:.1f} m; seed: 0.53 m)")
+    print(f"odometry ended {c['odom_error_m']:.4f} m and {math.degrees(c['odom_heading_error_rad']):.2f} deg "
+          f"from the truth ({c['odom_error_percent_of_path']:.2f} % of the path; seed: 2.85 m, 99.7 deg)")
+    rtf = summary["realtime_factor"]
+    print(f"{summary['sim_time_s']:.1f} s of sim time in {summary['wall_time_s']:.1f} s of wall time"
+          f" (x{rtf:.1f} real time); {summary['markers']} markers")
