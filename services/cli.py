@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "odometry": ("services.odometry", "odometry estimator: joint states in; odom and odom->base_link out"),
     "controller": ("services.controller", "wheel controller: goals in; wheel commands out (open or closed loop)"),
     "markers": ("services.markers", "marker recorder: the seed's mark_position, every marker kept"),
+    "recorder": ("services.recorder", "Rerun recorder: everything under the robot's prefix into a .rrd file"),
     "up": ("services.launcher", "start every service as its own process and supervise them"),
     "mission": ("services.mission", "client: drive the seed's laps around the boxes, print Table 3"),
     "demo": ("services.demo", "the main job: up + mission boxes --laps 10 + clean shutdown"),

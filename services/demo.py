@@ -21,7 +21,7 @@ log = logging.getLogger("wheelmesh.demo")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_mesh_arguments(parser)
+    add_mesh_arguments(parser, realtime_default=0.0)  # minutes, not the seed's 21
     parser.add_argument("--laps", type=int, default=10, help="laps around the boxes (default 10)")
     parser.add_argument("--timeout", type=float, default=3600.0, help="wall seconds before giving up")
 

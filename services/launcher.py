@@ -69,9 +69,11 @@ class ServiceProcess:
         except subprocess.TimeoutExpired:
             return None
 
-    def stop(self, sig: int = signal.SIGINT, timeout: float = 15.0) -> int:
-        """Signal, wait, kill if it will not go; the exit status."""
-        self.send_signal(sig)
+    def stop(self, sig: int | None = signal.SIGINT, timeout: float = 15.0) -> int:
+        """Signal (unless `sig` is None: already signalled), wait, kill if it will not go;
+        the exit status."""
+        if sig is not None:
+            self.send_signal(sig)
         if self.wait(timeout) is None:
             log.warning("%s did not stop within %g s: killing it", self.name, timeout)
             self.send_signal(signal.SIGKILL)
@@ -95,7 +97,7 @@ class MeshOptions:
     sim_args: list[str] = field(default_factory=list)
 
 
-def add_mesh_arguments(parser: argparse.ArgumentParser) -> None:
+def add_mesh_arguments(parser: argparse.ArgumentParser, *, realtime_default: float = 1.0) -> None:
     parser.add_argument("--robot", default=DEFAULT_ROBOT, help="robot name, the key prefix wheelmesh/<robot>/")
     parser.add_argument("--endpoint", default=DEFAULT_ENDPOINT,
                         help=f"where the simulator listens and the others connect (default {DEFAULT_ENDPOINT})")
@@ -105,9 +107,11 @@ def add_mesh_arguments(parser: argparse.ArgumentParser) -> None:
                         help="believed geometry and gains for odometry and controller (e.g. calibration.toml)")
     parser.add_argument("--mode", dest="control_mode", choices=MODES, default=OPEN_LOOP, help="controller mode")
     parser.add_argument("--pacing", choices=("lockstep", "realtime"), default="lockstep",
-                        help="lockstep: as fast as the slowest service, deterministic; realtime: see --realtime-factor")
-    parser.add_argument("--realtime-factor", type=float, default=1.0,
-                        help="with --pacing realtime: sim seconds per wall second (0 = as fast as possible)")
+                        help="lockstep: every tick waits for controller and odometry (deterministic); "
+                             "realtime: the sim keeps its own pace")
+    parser.add_argument("--realtime-factor", type=float, default=realtime_default,
+                        help=f"sim seconds per wall second, an upper bound in lockstep; 0 = as fast as possible "
+                             f"(default {realtime_default:g})")
     parser.add_argument("--no-record", action="store_true", help="do not start the Rerun recorder")
     parser.add_argument("--gui", action="store_true", help="open PyBullet's window")
     parser.add_argument("--log-level", default=None, help="for every service (default INFO)")
@@ -163,7 +167,7 @@ class Mesh:
         o = self.options
         connect = ["--connect", o.endpoint]
         params = ["--params", o.params] if o.params else []
-        pacing = ["--lockstep"] if o.lockstep else ["--realtime-factor", str(o.realtime_factor)]
+        pacing = (["--lockstep"] if o.lockstep else []) + ["--realtime-factor", str(o.realtime_factor)]
         commands = {
             "sim": ["sim", "--listen", o.endpoint, *pacing, *(["--gui"] if o.gui else []), *o.sim_args],
             "odometry": ["odometry", *connect, *params],
@@ -218,7 +222,7 @@ class Mesh:
         for name in names:
             self.services[name].send_signal(signal.SIGINT)
         for name in names:
-            statuses[name] = self.services[name].stop(signal.SIGINT)
+            statuses[name] = self.services[name].stop(None)
         bad = {n: s for n, s in statuses.items() if s != 0}
         if bad:
             log.warning("exit statuses: %s", bad)

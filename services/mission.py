@@ -218,8 +218,8 @@ def summarise(laps: int, initial: _Instant, final: _Instant, markers: list[Marke
         "laps": lap_rows,
         "laps_requested": laps,
         "mode": mode,
-        "initial": {"true": pose_dict(initial.true), "odom": pose_dict(initial.odom)},
-        "final": {"true": pose_dict(final.true), "odom": pose_dict(final.odom)},
+        "initial": {"stamp_ns": initial.stamp_ns, "true": pose_dict(initial.true), "odom": pose_dict(initial.odom)},
+        "final": {"stamp_ns": final.stamp_ns, "true": pose_dict(final.true), "odom": pose_dict(final.odom)},
         "closure": {
             "true_distance_from_start_m": true_from_start,
             "true_heading_from_start_rad": true_heading_from_start,

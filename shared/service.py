@@ -17,7 +17,7 @@ from types import FrameType
 from shared.bus import Bus
 from shared.keys import DEFAULT_ROBOT, Keys
 from shared.messages import ServiceStats
-from shared.zenoh_session import add_zenoh_arguments, config_from_args, open_session
+from shared.zenoh_session import add_zenoh_arguments, config_from_args, open_session, wait_for_links_to_settle
 
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 
@@ -55,6 +55,9 @@ class ServiceContext:
         for signum in (signal.SIGINT, signal.SIGTERM):
             signal.signal(signum, self._on_signal)
         self.bus = Bus(open_session(self._config))
+        # Let gossip link us to the peers already there before we declare anything, so
+        # that being ready (answering queries) means receiving everything.
+        wait_for_links_to_settle(self.bus.session)
         self.log.info("session %s open", self.bus.session.info.zid())
         return self
 

@@ -84,7 +84,7 @@ class Mesh:
         return service
 
     def start_sim(self, *args: str) -> ServiceProcess:
-        return self.start("sim", "--lockstep", *args, hub=True)
+        return self.start("sim", "--lockstep", "--realtime-factor", "0", *args, hub=True)
 
     @property
     def bus(self) -> Bus:

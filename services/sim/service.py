@@ -5,7 +5,8 @@ Every control period (whole physics steps) it publishes `clock`, `joint_states` 
 latest `cmd/wheels` and steps the physics. Pacing:
 - real time times a factor (`--realtime-factor 1`, `5`, ...; 0 = as fast as possible);
 - lockstep (`--lockstep`): the next tick starts only when every live participant has
-  acknowledged the current one (see shared/lockstep.py).
+  acknowledged the current one (see shared/lockstep.py); a real-time factor then caps
+  the pace (`--lockstep --realtime-factor 0` runs as fast as the slowest participant).
 All PyBullet calls and all query answers happen on this one thread.
 """
 
@@ -50,7 +51,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     sim.add_argument("--control-hz", type=float, default=60.0,
                      help="publish/command rate, Hz of sim time; must divide --physics-hz")
     sim.add_argument("--realtime-factor", type=float, default=1.0,
-                     help="sim seconds per wall second; 0 = as fast as possible")
+                     help="sim seconds per wall second, an upper bound in lockstep; 0 = as fast as possible")
     sim.add_argument("--lockstep", action="store_true",
                      help="advance only when every lockstep participant has answered the tick")
     sim.add_argument("--lockstep-timeout", type=float, default=10.0,
@@ -144,10 +145,10 @@ class Simulator:
         while not self.ctx.stop.is_set():
             if self.lockstep:
                 self._wait_for_participants()
-            elif self.realtime_factor > 0:
+            if self.realtime_factor > 0:  # in lockstep: an upper bound on the pace
                 due = wall_start + self.stamp_ns * 1e-9 / self.realtime_factor
                 self._handle_until(due)
-            else:
+            elif not self.lockstep:
                 self._handle_pending()
             if self.ctx.stop.is_set():
                 break
@@ -159,9 +160,9 @@ class Simulator:
         log.info("stopped at tick %d, sim time %.3f s", self.tick, self.stamp_ns * 1e-9)
 
     def _pacing_name(self) -> str:
-        if self.lockstep:
-            return "lockstep"
-        return f"real time x{self.realtime_factor:g}" if self.realtime_factor > 0 else "as fast as possible"
+        pace = f"real time x{self.realtime_factor:g}" if self.realtime_factor > 0 else "as fast as possible"
+        return f"lockstep, at most {pace}" if self.lockstep and self.realtime_factor > 0 else (
+            "lockstep" if self.lockstep else pace)
 
     def _handle_until(self, due: float) -> None:
         while True:
