@@ -282,7 +282,8 @@ class Simulator:
         if not all(math.isfinite(value) for value in (request.x, request.y, request.theta)):
             raise BadRequest(f"reset pose must be finite, got ({request.x}, {request.y}, {request.theta})")
         self.physics.place(request.x, request.y, request.theta)
-        self.command = WheelCommand(left=0.0, right=0.0)
+        # Stopped, but keeping the stamp: a command already in for this tick still counts.
+        self.command = WheelCommand(left=0.0, right=0.0, stamp_ns=self.command.stamp_ns)
         log.info("robot placed at (%.3f, %.3f, %.3f)", request.x, request.y, request.theta)
         x, y, theta, _v, _omega = self.physics.pose()
         return ResetReply(stamp_ns=self.stamp_ns, x=x, y=y, theta=theta)

@@ -1,0 +1,133 @@
+"""The Rerun recorder as a real process, its .rrd read back with rerun.chunk.
+
+rerun-sdk 0.41 has no `rerun.dataframe`: the file is read chunk by chunk with
+`rerun.chunk.RrdReader`, and checked with `rerun rrd verify`.
+"""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import pyarrow
+import pytest
+import rerun.chunk as rc
+from conftest import Mesh, wait_for
+
+from services.wheel_driver import LockstepWheelDriver
+from shared.bus import RequestError
+from shared.messages import GroundTruth, Marker, MarkRequest, Odometry, ServiceStats
+
+pytestmark = pytest.mark.integration
+
+
+def rows_per_entity(path: Path) -> Counter[str]:
+    rows: Counter[str] = Counter()
+    for chunk in rc.RrdReader(path).stream():
+        rows[chunk.entity_path] += chunk.num_rows
+    return rows
+
+
+def last_translation(path: Path, entity: str) -> list[float]:
+    last_time, last = None, None
+    for chunk in rc.RrdReader(path).stream():
+        if chunk.entity_path != entity or chunk.is_static:
+            continue
+        batch = chunk.to_record_batch()
+        times = batch.column("sim_time").cast(pyarrow.int64()).to_pylist()
+        translations = batch.column("Transform3D:translation").to_pylist()
+        for time, translation in zip(times, translations, strict=True):
+            if last_time is None or time >= last_time:
+                last_time, last = time, translation[0]
+    return last
+
+
+def verify(path: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(path)],
+                          capture_output=True, text=True, timeout=120)
+
+
+def recorder_ready(mesh: Mesh) -> bool:
+    try:
+        return bool(mesh.bus.request(mesh.keys.stats("recorder"), None, ServiceStats, timeout=1.0))
+    except RequestError:
+        return False
+
+
+def stamps_of(path: Path, entity: str) -> list[int]:
+    stamps = []
+    for chunk in rc.RrdReader(path).stream():
+        if chunk.entity_path == entity and not chunk.is_static:
+            stamps += chunk.to_record_batch().column("sim_time").cast(pyarrow.int64()).to_pylist()
+    return stamps
+
+
+def test_recording_holds_every_sample_and_the_last_pose_and_verifies(mesh: Mesh, tmp_path: Path):
+    rrd = tmp_path / "mission.rrd"
+    mesh.start_sim()  # no participant yet: time stands still
+    mesh.start("markers", "--file", str(tmp_path / "markers.jsonl"))
+    recorder = mesh.start("recorder", "--save", str(rrd))
+    wait_for(lambda: recorder_ready(mesh), timeout=30, what="the recorder")
+    odoms: list[Odometry] = []
+    truths: list[GroundTruth] = []
+    mesh.bus.subscribe(mesh.keys.odom, Odometry, odoms.append)
+    mesh.bus.subscribe(mesh.keys.ground_truth, GroundTruth, truths.append)
+    driver = LockstepWheelDriver(mesh.bus, mesh.keys, timeout=20.0, with_odometry=True)
+    mesh.start("odometry")
+    driver.start()
+    driver.drive(3.0, 3.0, 2.0)
+    driver.drive(-0.5, 0.5, 2.0)
+    mark = mesh.bus.request(mesh.keys.markers_mark, MarkRequest(stamp_ns=driver.clock.stamp_ns, label="here"),
+                            Marker)
+    driver.drive(2.0, 3.0, 2.0)
+    end = driver.snapshot()
+    # Freeze time (the sim holds when no participant is left) and stop the recorder.
+    mesh.services["odometry"].stop(signal.SIGTERM)
+    mesh.bus.close()
+    mesh._bus = None
+    stats = wait_for(lambda: _caught_up(mesh), timeout=20, what="the recorder to catch up")
+    assert recorder.stop(signal.SIGTERM) == 0
+    assert verify(rrd).returncode == 0
+    rows = rows_per_entity(rrd)
+    for entity in ("/world/boxes", "/world/course", "/world/ground", "/world/markers",
+                   "/plots/error/position_m", "/plots/wheels/left/commanded", "/plots/wheels/left/measured"):
+        assert rows[entity] > 0, entity
+    # One trajectory sample per message received, and the same instants the test saw.
+    assert rows["/world/trajectory/estimated"] == rows["/world/robot/estimated"] == stats.received[mesh.keys.odom]
+    assert rows["/world/trajectory/true"] == rows["/world/robot/true"] == stats.received[mesh.keys.ground_truth]
+    assert set(stamps_of(rrd, "/world/trajectory/estimated")) == {m.stamp_ns for m in odoms}
+    assert set(stamps_of(rrd, "/world/trajectory/true")) >= {m.stamp_ns for m in truths}
+    assert end.odom.stamp_ns == max(m.stamp_ns for m in odoms)
+    assert last_translation(rrd, "/world/robot/estimated") == pytest.approx([end.odom.x, end.odom.y, 0.0], abs=1e-6)
+    assert rows["/world/markers"] == 1 and mark.label == "here"
+    assert (tmp_path / "mission.png").stat().st_size > 1000
+    assert "recording finalised" in recorder.output
+
+
+def _caught_up(mesh: Mesh) -> ServiceStats | None:
+    """The recorder's stats once its counts stop changing (time is frozen)."""
+    try:
+        before = mesh.bus.request(mesh.keys.stats("recorder"), None, ServiceStats, timeout=2.0)
+        time.sleep(0.5)
+        after = mesh.bus.request(mesh.keys.stats("recorder"), None, ServiceStats, timeout=2.0)
+    except RequestError:
+        return None
+    return after if after.received == before.received else None
+
+
+def test_a_recording_stopped_with_sigterm_mid_stream_verifies(mesh: Mesh, tmp_path: Path):
+    rrd = tmp_path / "live.rrd"
+    mesh.start_sim()
+    mesh.start("odometry")  # the sim runs freely at the odometry's pace
+    recorder = mesh.start("recorder", "--save", str(rrd))
+    wait_for(lambda: recorder_ready(mesh), timeout=30, what="the recorder")
+    wait_for(lambda: mesh.bus.request(mesh.keys.stats("recorder"), None, ServiceStats)
+             .received.get(mesh.keys.odom, 0) > 500, timeout=30, what="data flowing")
+    assert recorder.stop(signal.SIGTERM) == 0
+    result = verify(rrd)
+    assert result.returncode == 0, result.stderr
+    assert rows_per_entity(rrd)["/world/trajectory/estimated"] > 500
