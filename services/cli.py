@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "controller": ("services.controller", "wheel controller: goals in; wheel commands out (open or closed loop)"),
     "markers": ("services.markers", "marker recorder: the seed's mark_position, every marker kept"),
     "recorder": ("services.recorder", "Rerun recorder: everything under the robot's prefix into a .rrd file"),
+    "router": ("services.router", "a Zenoh router, for services in client mode (docker compose)"),
     "up": ("services.launcher", "start every service as its own process and supervise them"),
     "mission": ("services.mission", "client: drive the seed's laps around the boxes, print Table 3"),
     "demo": ("services.demo", "the main job: up + mission boxes --laps 10 + clean shutdown"),

@@ -19,7 +19,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from shared.bus import Bus
+from shared.bus import Bus, RequestError
 from shared.keys import Keys
 from shared.kinematics import wrap_angle
 from shared.messages import (
@@ -58,13 +58,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--laps", type=int, default=10, help="laps around the boxes (default 10, as the seed)")
     parser.add_argument("--run-dir", type=Path, default=Path("."), help="where summary.json is written")
     parser.add_argument("--timeout", type=float, default=3600.0, help="wall seconds before giving up")
+    parser.add_argument("--ready-timeout", type=float, default=60.0,
+                        help="wall seconds to wait for the services to answer")
 
 
 def run(args: argparse.Namespace) -> int:
     if not 1 <= args.laps <= 1000:
         raise ConfigError("--laps must be between 1 and 1000")
     with ServiceContext(args, "mission") as ctx:
-        summary = BoxesMission(ctx.bus, ctx.keys, stop=ctx.stop).run(args.laps, timeout=args.timeout)
+        summary = BoxesMission(ctx.bus, ctx.keys, stop=ctx.stop).run(
+            args.laps, timeout=args.timeout, ready_timeout=args.ready_timeout)
     if summary is None:
         return 130
     write_summary(summary, args.run_dir)
@@ -145,14 +148,24 @@ class BoxesMission:
         stamp = found[-1]
         return _Instant(stamp, self.truth.poses[stamp], self.odom.poses[stamp])
 
-    def run(self, laps: int, *, timeout: float = 3600.0) -> dict | None:
-        if not self._wait(lambda: self.status is not None, "the controller's status", 30.0):
+    def _request(self, key: str, request, reply_type, ready_timeout: float):
+        """A request that waits for its service to come up (as under docker compose)."""
+        deadline = time.monotonic() + ready_timeout
+        while True:
+            try:
+                return self.bus.request(key, request, reply_type, timeout=2.0)
+            except RequestError as exc:
+                if "no reply" not in str(exc) or time.monotonic() > deadline or self.stop.is_set():
+                    raise
+
+    def run(self, laps: int, *, timeout: float = 3600.0, ready_timeout: float = 60.0) -> dict | None:
+        if not self._wait(lambda: self.status is not None, "the controller's status", ready_timeout):
             return None
         if self.status.current_action != "idle":
             raise RuntimeError("the controller is busy with other goals; wait for it or restart it")
-        markers_before = len(self.bus.request(self.keys.markers, None, MarkerList, timeout=5.0).markers)
-        reset = self.bus.request(self.keys.sim_reset, ResetRequest(), ResetReply, timeout=10.0)
-        self.bus.request(self.keys.odom_reset, ResetRequest(), Odometry, timeout=10.0)
+        markers_before = len(self._request(self.keys.markers, None, MarkerList, ready_timeout).markers)
+        reset = self._request(self.keys.sim_reset, ResetRequest(), ResetReply, ready_timeout)
+        self._request(self.keys.odom_reset, ResetRequest(), Odometry, ready_timeout)
         # The odometry reset only takes effect with its next sample: start after it.
         initial = self._instant_after(max(reset.stamp_ns, self.odom.latest_stamp or 0) + 1, 30.0)
         if initial is None:

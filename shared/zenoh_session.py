@@ -29,7 +29,7 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, *, mode_flag: bool = Tr
     the command uses `--mode` for itself (the controller's open/closed loop)."""
     group = parser.add_argument_group("zenoh")
     names = ("--zenoh-mode", "--mode", "-m") if mode_flag else ("--zenoh-mode",)
-    group.add_argument(*names, dest="mode", choices=MODES, help="session mode (default: peer)")
+    group.add_argument(*names, dest="mode", choices=MODES, help="session mode (default: peer; router for the simulator, the others' hub)")
     group.add_argument(
         "--connect", "-e", action="append", default=None, metavar="ENDPOINT",
         help=f"endpoint to connect to, repeatable (default for services: {DEFAULT_ENDPOINT})",
@@ -66,8 +66,8 @@ def build_config(
             raise ZenohConfigError(f"cannot load Zenoh config {config_file}: {exc}") from exc
     else:
         config = zenoh.Config()
-        # Loopback defaults only when no file decides the network.
-        if listen is None:
+        # Loopback defaults only when no file decides the network; a client listens on nothing.
+        if listen is None and mode != "client":
             listen = [DEFAULT_ENDPOINT] if hub else [EPHEMERAL_LOOPBACK]
         if connect is None and not hub:
             connect = [DEFAULT_ENDPOINT]

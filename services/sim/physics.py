@@ -10,12 +10,36 @@ a frictionless sphere, so it carries load but no traction.
 
 from __future__ import annotations
 
+import ctypes
 import math
+import os
+import sys
 import tempfile
 from pathlib import Path
 
-import pybullet
-import pybullet_data
+
+def _import_pybullet_quietly():
+    """pybullet prints its build time on stdout at import; keep stdout for what users asked."""
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # no real stdout (e.g. captured)
+        import pybullet
+        return pybullet
+    sys.stdout.flush()
+    saved = os.dup(fd)
+    try:
+        with open(os.devnull, "wb") as devnull:
+            os.dup2(devnull.fileno(), fd)
+            import pybullet
+            ctypes.CDLL(None).fflush(None)  # the C library buffers it: flush into /dev/null
+    finally:
+        os.dup2(saved, fd)
+        os.close(saved)
+    return pybullet
+
+
+pybullet = _import_pybullet_quietly()
+import pybullet_data  # noqa: E402  (after pybullet, which it belongs to)
 
 from services.sim.world import BOXES, TrueRobot
 from shared.messages import Box

@@ -116,6 +116,7 @@ class Simulator:
         self.command_received_ns: int | None = None
         self.acked: dict[str, int] = {}  # live participant -> last acknowledged stamp
         self.awaited_command_ns = -1  # a participant said it commanded this tick
+        self.command_stamp_ns = -1  # the newest stamp a received command carried
 
         bus, keys = ctx.bus, ctx.keys
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
@@ -196,7 +197,7 @@ class Simulator:
                 deadline = time.monotonic() + self.lockstep_timeout
             else:
                 late = [name for name, acked in self.acked.items() if acked < stamp]
-                command_due = self.awaited_command_ns >= stamp and self.command.stamp_ns < stamp
+                command_due = self.awaited_command_ns >= stamp and self.command_stamp_ns < stamp
                 if not late and not command_due:
                     return
                 if not late:
@@ -215,8 +216,10 @@ class Simulator:
 
     def _handle(self, event: object) -> None:
         if isinstance(event, WheelCommand):
-            if event.stamp_ns >= self.command.stamp_ns or event.stamp_ns == 0:
-                self.command = event  # a late command for an older tick must not win
+            # A late command for an older tick must not win; unstamped (0) ones always do.
+            if event.stamp_ns >= self.command_stamp_ns or event.stamp_ns == 0:
+                self.command = event
+                self.command_stamp_ns = max(self.command_stamp_ns, event.stamp_ns)
                 self.command_received_ns = self.stamp_ns
         elif isinstance(event, TickAck):
             if event.participant in self.acked:
@@ -248,7 +251,7 @@ class Simulator:
             if command.left != 0.0 or command.right != 0.0:
                 log.warning("no wheel command for %.2f s of sim time: stopping the wheels",
                             self.command_timeout_ns * 1e-9)
-                self.command = command = WheelCommand(left=0.0, right=0.0, stamp_ns=command.stamp_ns)
+                self.command = command = WheelCommand(left=0.0, right=0.0)
         self.physics.set_wheel_rates(command.left, command.right)
 
     # -- outputs -----------------------------------------------------------------------
@@ -282,8 +285,7 @@ class Simulator:
         if not all(math.isfinite(value) for value in (request.x, request.y, request.theta)):
             raise BadRequest(f"reset pose must be finite, got ({request.x}, {request.y}, {request.theta})")
         self.physics.place(request.x, request.y, request.theta)
-        # Stopped, but keeping the stamp: a command already in for this tick still counts.
-        self.command = WheelCommand(left=0.0, right=0.0, stamp_ns=self.command.stamp_ns)
+        self.command = WheelCommand(left=0.0, right=0.0)
         log.info("robot placed at (%.3f, %.3f, %.3f)", request.x, request.y, request.theta)
         x, y, theta, _v, _omega = self.physics.pose()
         return ResetReply(stamp_ns=self.stamp_ns, x=x, y=y, theta=theta)

@@ -1,0 +1,51 @@
+# The mesh across containers: one Zenoh router, every service in client mode against it,
+# and a one-shot mission. Outputs land in ./runs/compose/ on the host.
+#   docker compose up --build            # runs the ten laps, then the mission exits
+#   docker compose down                  # stops the services (the recorder finalises its .rrd)
+x-service: &service
+  build: .
+  image: wheelmesh:latest
+  init: true  # signals reach the Python process, so it shuts down cleanly
+  volumes:
+    - ./runs:/app/runs
+  depends_on:
+    - router
+
+services:
+  router:
+    build: .
+    image: wheelmesh:latest
+    init: true
+    command: ["router", "--listen", "tcp/0.0.0.0:7447"]
+    ports:
+      - "7447:7447"
+
+  sim:
+    <<: *service
+    command: ["sim", "--zenoh-mode", "client", "--connect", "tcp/router:7447",
+              "--lockstep", "--realtime-factor", "0"]
+
+  odometry:
+    <<: *service
+    command: ["odometry", "--zenoh-mode", "client", "--connect", "tcp/router:7447"]
+
+  controller:
+    <<: *service
+    command: ["controller", "--zenoh-mode", "client", "--connect", "tcp/router:7447", "--mode", "open-loop"]
+
+  markers:
+    <<: *service
+    command: ["markers", "--zenoh-mode", "client", "--connect", "tcp/router:7447",
+              "--file", "runs/compose/markers.jsonl"]
+
+  recorder:
+    <<: *service
+    command: ["recorder", "--zenoh-mode", "client", "--connect", "tcp/router:7447",
+              "--save", "runs/compose/mission.rrd"]
+
+  mission:
+    <<: *service
+    restart: "no"
+    depends_on: [router, sim, odometry, controller, markers, recorder]
+    command: ["mission", "boxes", "--laps", "10", "--zenoh-mode", "client", "--connect", "tcp/router:7447",
+              "--run-dir", "runs/compose"]
