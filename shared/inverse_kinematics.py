@@ -46,7 +46,8 @@ class Action:
 
     def describe(self) -> str:
         unit = "m" if self.kind == "FORWARD" else "rad"
-        return f"{self.kind} {self.amount:+.3f}{unit} {self.duration:.2f}s"
+        timed = f" {self.duration:.2f}s" if self.duration > 0 else ""  # closed loop has no duration
+        return f"{self.kind} {self.amount:+.3f}{unit}{timed}"
 
 
 def validate_goal(goal: Goal, index: int) -> None:

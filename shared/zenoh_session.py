@@ -18,6 +18,7 @@ import zenoh
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 EPHEMERAL_LOOPBACK = "tcp/127.0.0.1:0"
 MODES = ("peer", "client", "router")
+CLIENT_CONNECT_TIMEOUT_MS = 30_000
 
 
 class ZenohConfigError(ValueError):
@@ -76,6 +77,10 @@ def build_config(
         # what a peer publishes before gossip has linked it to a newcomer is lost.
         mode = "router"
     _insert(config, "mode", mode)
+    if mode == "client" and not config_file:
+        # A client cannot open without its router: give one started alongside (docker
+        # compose) time to come up instead of failing at once.
+        _insert(config, "connect/timeout_ms", CLIENT_CONNECT_TIMEOUT_MS)
     _insert(config, "connect/endpoints", connect)
     _insert(config, "listen/endpoints", listen)
     if not config_file or multicast_scouting:
