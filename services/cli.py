@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "router": ("services.router", "a Zenoh router, for services in client mode (docker compose)"),
     "up": ("services.launcher", "start every service as its own process and supervise them"),
     "mission": ("services.mission", "client: drive the seed's laps around the boxes, print Table 3"),
+    "calibrate": ("services.calibrate", "estimate wheel radii and separation by driving: seed, least squares, UMBmark"),
     "demo": ("services.demo", "the main job: up + mission boxes --laps 10 + clean shutdown"),
 }
 

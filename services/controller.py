@@ -2,7 +2,7 @@
 
 On every sim tick (the `clock`) it asks the GoalExecutor (shared/goal_executor.py) for
 the wheel rates of the coming control period, publishes them on `cmd/wheels` stamped with
-the tick, publishes `controller/status`, and acknowledges the tick for lockstep. Time is
+the tick, publishes `controller/status` (on change, else twice a sim second), and acknowledges the tick for lockstep. Time is
 sim time from the clock, never the wall clock. In closed loop it acts on the odometry of
 the same tick. After each FORWARD it calls `markers/mark`, as the seed's controller
 called `/mark_position`. Goals arrive on the queryable `controller/goals`.
@@ -37,6 +37,7 @@ log = logging.getLogger("wheelmesh.controller")
 MAX_GOALS_PER_REQUEST = 10_000
 ODOM_RECOVER_AFTER_S = 0.5  # wall s: then ask odometry for its latest pose
 ODOM_GIVE_UP_AFTER_S = 10.0  # wall s: then act on the latest pose we have
+STATUS_PERIOD_NS = 500_000_000  # sim time between status messages when nothing changes
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -74,6 +75,8 @@ class ControllerService:
         self.mark = mark
         self.last_tick = -1
         self.pending_tick: Clock | None = None
+        self.last_status_state: tuple | None = None
+        self.last_status_ns = 0
         self.odom: Odometry | None = None
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
         self.command_pub = self.bus.publisher(self.keys.cmd_wheels)
@@ -119,15 +122,24 @@ class ControllerService:
         else:
             left, right, finished = self.executor.step(clock.stamp_ns, pose)
         self.command_pub.put(WheelCommand(left=left, right=right, stamp_ns=clock.stamp_ns))
-        self.status_pub.put(ControllerStatus(
-            stamp_ns=clock.stamp_ns, mode=self.executor.mode, queue_length=self.executor.queue_length,
-            current_action=self.executor.current, goals_done=self.executor.goals_done,
-            goals_total=self.executor.goals_total, actions_done=self.executor.actions_done,
-            left=left, right=right,
-        ))
+        self._publish_status(clock.stamp_ns, left, right)
         for event in finished:
             self._on_finished(event)
         self.lockstep.ack(clock.stamp_ns, commanded=True)
+
+    def _publish_status(self, stamp_ns: int, left: float, right: float) -> None:
+        """On every change of state, and every STATUS_PERIOD_NS of sim time in between
+        (the wheel commands themselves are on `cmd/wheels` every tick)."""
+        e = self.executor
+        state = (e.queue_length, e.current, e.goals_done, e.goals_total)
+        if state == self.last_status_state and stamp_ns - self.last_status_ns < STATUS_PERIOD_NS:
+            return
+        self.last_status_state, self.last_status_ns = state, stamp_ns
+        self.status_pub.put(ControllerStatus(
+            stamp_ns=stamp_ns, mode=e.mode, queue_length=e.queue_length, current_action=e.current,
+            goals_done=e.goals_done, goals_total=e.goals_total, actions_done=e.actions_done,
+            left=left, right=right,
+        ))
 
     def _odometry_at(self, stamp_ns: int) -> Odometry | None:
         """The odometry of this tick, waiting for it (it comes from another process)."""

@@ -1,8 +1,8 @@
 """`wheelmesh mission boxes --laps N`: the seed's Part 4, ten laps around the boxes.
 
-Resets the robot and the odometry to the origin, sends four goals per lap (turn left,
-then drive 3.75 m, 2.9 m, 3.75 m, 2.9 m), shows progress, waits until the controller is
-idle, then prints the seed's Table 3 (initial and final pose, true and odometry) and
+Resets the robot and the odometry to the origin, marks the start, sends four goals per
+lap (turn left, then drive 3.75 m, 2.9 m, 3.75 m, 2.9 m), shows progress, waits until the
+controller is idle, marks the end, then prints the seed's Table 3 (initial and final pose, true and odometry) and
 per-lap figures from the markers the controller recorded after each drive, and writes
 `summary.json` (other tools read it: keep its fields stable).
 """
@@ -27,19 +27,19 @@ from shared.messages import (
     Goal,
     GoalsReply,
     GoalsRequest,
-    GroundTruth,
     Marker,
     MarkerList,
+    MarkRequest,
     Odometry,
     Pose2D,
     ResetReply,
     ResetRequest,
 )
-from shared.pose_history import PoseHistory
 from shared.service import ConfigError, ServiceContext, add_service_arguments
 
 SEED_LEGS = (3.75, 2.9, 3.75, 2.9)  # m, each after a 90-degree left turn
 SETTLE_S = 0.5  # sim s after the last goal before the final pose is taken
+START_LABEL, END_LABEL = "mission start", "mission end"
 SEED_TABLE3 = {"true": Pose2D(x=-0.44, y=-0.29, theta=-0.31), "odom": Pose2D(x=-3.22, y=0.33, theta=1.43)}
 
 
@@ -97,12 +97,10 @@ class BoxesMission:
         self.keys = keys
         self.stop = stop or threading.Event()
         self.progress = progress
+        # Only the (sparse) controller status: the poses of the instants that matter come
+        # from markers, so the mission adds no per-tick load to the mesh.
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
-        self.truth = PoseHistory()
-        self.odom = PoseHistory()
         self.status: ControllerStatus | None = None
-        bus.subscribe_to(keys.ground_truth, GroundTruth, self.inbox)
-        bus.subscribe_to(keys.odom, Odometry, self.inbox)
         bus.subscribe_to(keys.controller_status, ControllerStatus, self.inbox)
 
     def _drain(self, timeout: float = 0.05) -> None:
@@ -111,13 +109,8 @@ class BoxesMission:
         except queue.Empty:
             return
         while True:
-            if isinstance(event, GroundTruth):
-                self.truth.add(event.stamp_ns, event.x, event.y, event.theta)
-            elif isinstance(event, Odometry):
-                self.odom.add(event.stamp_ns, event.x, event.y, event.theta)
-            elif isinstance(event, ControllerStatus):
-                if self.status is None or event.stamp_ns >= self.status.stamp_ns:
-                    self.status = event
+            if self.status is None or event.stamp_ns >= self.status.stamp_ns:
+                self.status = event
             try:
                 event = self.inbox.get_nowait()
             except queue.Empty:
@@ -133,20 +126,15 @@ class BoxesMission:
             self._drain()
         return True
 
-    def _instant_after(self, stamp_ns: int, timeout: float) -> _Instant | None:
-        """Truth and odometry of one tick at or after `stamp_ns`."""
-        found: list[int] = []
-
-        def both() -> bool:
-            common = [s for s in self.odom.poses if s >= stamp_ns and s in self.truth]
-            if common:
-                found.append(common[0])
-            return bool(common)
-
-        if not self._wait(both, "odometry and ground truth", timeout):
+    def _instant_after(self, stamp_ns: int, label: str, timeout: float) -> _Instant | None:
+        """A marker (true and odometry pose) at the first status tick after `stamp_ns`."""
+        if not self._wait(lambda: self.status.stamp_ns > stamp_ns, f"sim time {stamp_ns * 1e-9:.3f} s", timeout):
             return None
-        stamp = found[-1]
-        return _Instant(stamp, self.truth.poses[stamp], self.odom.poses[stamp])
+        marker = self.bus.request(self.keys.markers_mark, MarkRequest(stamp_ns=self.status.stamp_ns, label=label),
+                                  Marker, timeout=10.0)
+        if marker.odom is None or marker.truth is None:
+            raise RuntimeError(f"the marker recorder has no {'odometry' if marker.odom is None else 'true'} pose")
+        return _Instant(marker.stamp_ns, marker.truth, marker.odom)
 
     def _request(self, key: str, request, reply_type, ready_timeout: float):
         """A request that waits for its service to come up (as under docker compose)."""
@@ -157,6 +145,7 @@ class BoxesMission:
             except RequestError as exc:
                 if "no reply" not in str(exc) or time.monotonic() > deadline or self.stop.is_set():
                     raise
+                time.sleep(0.25)
 
     def run(self, laps: int, *, timeout: float = 3600.0, ready_timeout: float = 60.0) -> dict | None:
         if not self._wait(lambda: self.status is not None, "the controller's status", ready_timeout):
@@ -164,10 +153,10 @@ class BoxesMission:
         if self.status.current_action != "idle":
             raise RuntimeError("the controller is busy with other goals; wait for it or restart it")
         markers_before = len(self._request(self.keys.markers, None, MarkerList, ready_timeout).markers)
-        reset = self._request(self.keys.sim_reset, ResetRequest(), ResetReply, ready_timeout)
-        self._request(self.keys.odom_reset, ResetRequest(), Odometry, ready_timeout)
-        # The odometry reset only takes effect with its next sample: start after it.
-        initial = self._instant_after(max(reset.stamp_ns, self.odom.latest_stamp or 0) + 1, 30.0)
+        self._request(self.keys.sim_reset, ResetRequest(), ResetReply, ready_timeout)
+        reset = self._request(self.keys.odom_reset, ResetRequest(), Odometry, ready_timeout)
+        # The odometry reset takes effect with its next sample: start after it.
+        initial = self._instant_after(reset.stamp_ns, START_LABEL, 30.0)
         if initial is None:
             return None
         goals = boxes_goals(laps)
@@ -187,11 +176,12 @@ class BoxesMission:
         if not self._wait(done, f"{len(goals)} goals", timeout):
             return None
         settle_from = self.status.stamp_ns + int(SETTLE_S * 1e9)
-        final = self._instant_after(settle_from, 30.0)
+        final = self._instant_after(settle_from, END_LABEL, 30.0)
         if final is None:
             return None
         wall = time.monotonic() - wall_start
-        markers = self.bus.request(self.keys.markers, None, MarkerList, timeout=5.0).markers[markers_before:]
+        markers = [m for m in self.bus.request(self.keys.markers, None, MarkerList, timeout=5.0).markers[markers_before:]
+                   if m.label not in (START_LABEL, END_LABEL)]
         return summarise(laps, initial, final, markers, self.status.mode, wall)
 
     def _report_progress(self, status: ControllerStatus, first_goal: int, goals: int,

@@ -130,13 +130,17 @@ class LockstepWheelDriver:
         self.next_tick()
         return self.snapshot()
 
-    def hold(self, ticks: int, left: float = 0.0, right: float = 0.0) -> Snapshot:
-        """Command (left, right) for `ticks` control periods; return the state after."""
+    def hold(self, ticks: int, left: float = 0.0, right: float = 0.0,
+             trace: list[Snapshot] | None = None) -> Snapshot:
+        """Command (left, right) for `ticks` control periods; return the state after.
+        With `trace`, the state of every tick is appended to it."""
         if self.clock is None:
             self.start()
         for _ in range(ticks):
             self.command(left, right)
             self.next_tick()
+            if trace is not None:
+                trace.append(self.snapshot())
         return self.snapshot()
 
     def ticks_for(self, seconds: float) -> int:
@@ -144,10 +148,11 @@ class LockstepWheelDriver:
             self.hold(1)  # two ticks seen: the control period is known
         return round(seconds * 1e9 / self.control_period_ns)
 
-    def drive(self, left: float, right: float, seconds: float, *, settle_s: float = 0.5) -> Segment:
+    def drive(self, left: float, right: float, seconds: float, *, settle_s: float = 0.5,
+              trace: list[Snapshot] | None = None) -> Segment:
         """Wheel rates for `seconds` of sim time, then stop and settle; start and end states."""
         ticks = self.ticks_for(seconds)
         start = self.snapshot()
-        self.hold(ticks, left, right)
-        end = self.hold(self.ticks_for(settle_s))
+        self.hold(ticks, left, right, trace)
+        end = self.hold(self.ticks_for(settle_s), trace=trace)
         return Segment(left, right, ticks, start, end)

@@ -78,7 +78,9 @@ def test_one_open_loop_lap_through_up_and_mission(tmp_path):
         # Open loop on the nominal robot ends within a few cm of the start (seed: 0.53 m after 10).
         assert summary["closure"]["true_distance_from_start_m"] < 0.05
         markers = [json.loads(line) for line in (run_dir / "markers.jsonl").read_text().splitlines()]
-        assert [m["label"] for m in markers] == [f"lap 1 leg {i}" for i in range(1, 5)]  # one per FORWARD
+        # One per FORWARD, between the two the mission takes for Table 3.
+        assert [m["label"] for m in markers] == ["mission start", *(f"lap 1 leg {i}" for i in range(1, 5)),
+                                                 "mission end"]
         assert summary["markers"] == 4
     finally:
         if tap:
