@@ -4,7 +4,7 @@ On every sim tick (the `clock`) it asks the GoalExecutor (shared/goal_executor.p
 the wheel rates of the coming control period, publishes them on `cmd/wheels` stamped with
 the tick, publishes `controller/status` (on change, else twice a sim second), and acknowledges the tick for lockstep. Time is
 sim time from the clock, never the wall clock. In closed loop it acts on the odometry of
-the same tick. After each FORWARD it calls `markers/mark`, as the seed's controller
+the previous tick (one control period of latency). After each FORWARD it calls `markers/mark`, as the seed's controller
 called `/mark_position`. Goals arrive on the queryable `controller/goals`.
 """
 
@@ -37,6 +37,7 @@ log = logging.getLogger("wheelmesh.controller")
 MAX_GOALS_PER_REQUEST = 10_000
 ODOM_RECOVER_AFTER_S = 0.5  # wall s: then ask odometry for its latest pose
 ODOM_GIVE_UP_AFTER_S = 10.0  # wall s: then act on the latest pose we have
+RECENT_ODOM = 8  # odometry messages kept by stamp
 STATUS_PERIOD_NS = 500_000_000  # sim time between status messages when nothing changes
 
 
@@ -77,7 +78,9 @@ class ControllerService:
         self.pending_tick: Clock | None = None
         self.last_status_state: tuple | None = None
         self.last_status_ns = 0
-        self.odom: Odometry | None = None
+        self.odom: Odometry | None = None  # the newest
+        self.recent_odom: dict[int, Odometry] = {}  # by stamp, the last few ticks
+        self.previous_stamp: int | None = None
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
         self.command_pub = self.bus.publisher(self.keys.cmd_wheels)
         self.status_pub = self.bus.publisher(self.keys.controller_status)
@@ -107,6 +110,9 @@ class ControllerService:
                 self.last_tick = event.tick
                 self.pending_tick = event
         elif isinstance(event, Odometry):
+            self.recent_odom[event.stamp_ns] = event
+            if len(self.recent_odom) > RECENT_ODOM:
+                del self.recent_odom[min(self.recent_odom)]
             if self.odom is None or event.stamp_ns >= self.odom.stamp_ns:
                 self.odom = event
         elif isinstance(event, QueryEvent):
@@ -115,8 +121,11 @@ class ControllerService:
     def _on_tick(self, clock: Clock) -> None:
         pose = None
         if self.executor.mode == CLOSED_LOOP:
-            odom = self._odometry_at(clock.stamp_ns)
+            # The odometry of the previous tick: one control period of latency, as on a
+            # real robot, and odometry and controller work on a tick side by side.
+            odom = self.odom if self.previous_stamp is None else self._odometry_at(self.previous_stamp)
             pose = None if odom is None else (odom.x, odom.y, odom.theta)
+        self.previous_stamp = clock.stamp_ns
         if pose is None and self.executor.mode == CLOSED_LOOP and not self.executor.idle:
             left, right, finished = 0.0, 0.0, []  # no odometry yet: hold still
         else:
@@ -142,10 +151,13 @@ class ControllerService:
         ))
 
     def _odometry_at(self, stamp_ns: int) -> Odometry | None:
-        """The odometry of this tick, waiting for it (it comes from another process)."""
+        """The odometry of the tick at `stamp_ns`, waiting for it (it comes from another
+        process); exactly that one, so that a lockstep run is deterministic."""
         start = time.monotonic()
         recovered = False
-        while self.odom is None or self.odom.stamp_ns < stamp_ns:
+        while stamp_ns not in self.recent_odom:
+            if self.odom is not None and self.odom.stamp_ns > stamp_ns:
+                return self.odom  # that tick's odometry will not come (it joined later)
             waited = time.monotonic() - start
             if waited > ODOM_GIVE_UP_AFTER_S or self.ctx.stop.is_set():
                 log.warning("no odometry for sim time %.3f s: acting on the latest", stamp_ns * 1e-9)
@@ -162,7 +174,7 @@ class ControllerService:
                 self._handle(self.inbox.get(timeout=0.05))
             except queue.Empty:
                 continue
-        return self.odom
+        return self.recent_odom[stamp_ns]
 
     def _on_finished(self, event: Finished) -> None:
         log.info("%s done (goal %d%s) at %.3f s", event.kind, event.goal_index,
@@ -184,7 +196,7 @@ class ControllerService:
                 validate_goal(goal, index)
         except GoalError as exc:
             raise BadRequest(f"{exc}; no goal was queued") from exc
-        self.executor.add_goals(request.goals)
+        self.executor.add_goals(request.goals, not_before_ns=request.start_stamp_ns)
         log.info("queued %d goal(s); %d in total", len(request.goals), self.executor.goals_total)
         return GoalsReply(accepted=len(request.goals), queue_length=self.executor.queue_length,
                           goals_total=self.executor.goals_total)

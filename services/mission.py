@@ -21,6 +21,7 @@ from pathlib import Path
 
 from shared.bus import Bus, RequestError
 from shared.keys import Keys
+from shared.lockstep import LockstepHold
 from shared.kinematics import wrap_angle
 from shared.messages import (
     ControllerStatus,
@@ -126,11 +127,11 @@ class BoxesMission:
             self._drain()
         return True
 
-    def _instant_after(self, stamp_ns: int, label: str, timeout: float) -> _Instant | None:
-        """A marker (true and odometry pose) at the first status tick after `stamp_ns`."""
-        if not self._wait(lambda: self.status.stamp_ns > stamp_ns, f"sim time {stamp_ns * 1e-9:.3f} s", timeout):
+    def _instant_at(self, stamp_ns: int, label: str, timeout: float) -> _Instant | None:
+        """A marker (true and odometry pose) of the tick at `stamp_ns`, once it has passed."""
+        if not self._wait(lambda: self.status.stamp_ns >= stamp_ns, f"sim time {stamp_ns * 1e-9:.3f} s", timeout):
             return None
-        marker = self.bus.request(self.keys.markers_mark, MarkRequest(stamp_ns=self.status.stamp_ns, label=label),
+        marker = self.bus.request(self.keys.markers_mark, MarkRequest(stamp_ns=stamp_ns, label=label),
                                   Marker, timeout=10.0)
         if marker.odom is None or marker.truth is None:
             raise RuntimeError(f"the marker recorder has no {'odometry' if marker.odom is None else 'true'} pose")
@@ -153,15 +154,20 @@ class BoxesMission:
         if self.status.current_action != "idle":
             raise RuntimeError("the controller is busy with other goals; wait for it or restart it")
         markers_before = len(self._request(self.keys.markers, None, MarkerList, ready_timeout).markers)
-        self._request(self.keys.sim_reset, ResetRequest(), ResetReply, ready_timeout)
-        reset = self._request(self.keys.odom_reset, ResetRequest(), Odometry, ready_timeout)
-        # The odometry reset takes effect with its next sample: start after it.
-        initial = self._instant_after(reset.stamp_ns, START_LABEL, 30.0)
+        goals = boxes_goals(laps)
+        # Hold a lockstep sim at one tick while the world, the odometry and the goals are
+        # set: the run then starts at the same instant whatever the requests' timing.
+        with LockstepHold(self.bus, self.keys, "mission") as now_ns:
+            self._request(self.keys.sim_reset, ResetRequest(fresh_physics=True), ResetReply, ready_timeout)
+            self._request(self.keys.odom_reset, ResetRequest(), Odometry, ready_timeout)
+            # Start once the odometry's reset has taken effect and the robot has settled.
+            start_ns = now_ns + int(SETTLE_S * 1e9)
+            reply = self.bus.request(self.keys.controller_goals, GoalsRequest(goals=goals, start_stamp_ns=start_ns),
+                                     GoalsReply, timeout=10.0)
+        target_total = reply.goals_total
+        initial = self._instant_at(start_ns, START_LABEL, 60.0)
         if initial is None:
             return None
-        goals = boxes_goals(laps)
-        reply = self.bus.request(self.keys.controller_goals, GoalsRequest(goals=goals), GoalsReply, timeout=10.0)
-        target_total = reply.goals_total
         wall_start, sim_start = time.monotonic(), initial.stamp_ns
         last_report = wall_start
 
@@ -175,8 +181,7 @@ class BoxesMission:
 
         if not self._wait(done, f"{len(goals)} goals", timeout):
             return None
-        settle_from = self.status.stamp_ns + int(SETTLE_S * 1e9)
-        final = self._instant_after(settle_from, END_LABEL, 30.0)
+        final = self._instant_at(self.status.stamp_ns + int(SETTLE_S * 1e9), END_LABEL, 60.0)
         if final is None:
             return None
         wall = time.monotonic() - wall_start

@@ -67,6 +67,7 @@ class _QueuedGoal:
     goal: Goal
     index: int
     chained: bool  # start from the previous goal's target, not the current pose
+    not_before_ns: int = 0  # sim time before which the goal does not start
 
 
 @dataclass
@@ -113,11 +114,13 @@ class GoalExecutor:
 
     # -- queue -------------------------------------------------------------------------
 
-    def add_goals(self, goals: list[Goal]) -> None:
-        """Queue goals (already validated). In closed loop a batch is one chained path."""
+    def add_goals(self, goals: list[Goal], *, not_before_ns: int = 0) -> None:
+        """Queue goals (already validated), to start no earlier than `not_before_ns` of sim
+        time (so that when a request arrives does not matter). In closed loop a batch is
+        one chained path."""
         for position, goal in enumerate(goals):
             chained = position > 0 or not self.idle
-            self._goals.append(_QueuedGoal(goal, self.goals_total, chained))
+            self._goals.append(_QueuedGoal(goal, self.goals_total, chained, not_before_ns))
             self.goals_total += 1
 
     @property
@@ -153,7 +156,7 @@ class GoalExecutor:
 
     def _start_next(self, stamp_ns: int, pose: Pose | None) -> bool:
         while not self._actions:
-            if not self._goals:
+            if not self._goals or self._goals[0].not_before_ns > stamp_ns:
                 return False
             self._begin_goal(self._goals.popleft(), pose)
             if not self._actions:  # a goal with nothing to do is done at once

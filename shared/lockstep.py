@@ -12,10 +12,50 @@ acknowledgements are simply not read.
 
 from __future__ import annotations
 
+import queue
+import time
+
+import msgspec
+
 from shared.bus import Bus
 from shared.keys import Keys
-from shared.messages import TickAck
+from shared.messages import Clock, TickAck
 from shared.zenoh_session import wait_for_links_to_settle
+
+
+class LockstepHold:
+    """`with LockstepHold(bus, keys, "mission") as stamp_ns:` keeps a lockstep sim at one
+    tick (it joins and never answers) while the body sets things up, then leaves.
+
+    Requests made inside (resets, goals) all land in the same tick, so a run that starts
+    this way does not depend on how fast its requests travelled. Outside lockstep the
+    sim does not wait and this only reports the current tick.
+    """
+
+    def __init__(self, bus: Bus, keys: Keys, name: str, *, timeout: float = 10.0):
+        self.bus, self.keys, self.name, self.timeout = bus, keys, name, timeout
+        self._clocks: queue.SimpleQueue = queue.SimpleQueue()
+        self._entities: list = []
+
+    def __enter__(self) -> int:
+        self._entities.append(self.bus.session.declare_subscriber(
+            self.keys.clock, lambda sample: self._clocks.put(sample.payload.to_bytes())))
+        wait_for_links_to_settle(self.bus.session)
+        self._entities.append(self.bus.session.liveliness().declare_token(self.keys.lockstep_participant(self.name)))
+        # The sim repeats its current tick when we join; drain to the newest.
+        try:
+            payload = self._clocks.get(timeout=self.timeout)
+        except queue.Empty:
+            raise TimeoutError(f"no sim clock within {self.timeout:g} s: is the sim running?") from None
+        time.sleep(0.05)
+        while not self._clocks.empty():
+            payload = self._clocks.get_nowait()
+        return msgspec.msgpack.decode(payload, type=Clock).stamp_ns
+
+    def __exit__(self, *_exc: object) -> None:
+        for entity in reversed(self._entities):
+            entity.undeclare()
+        self._entities.clear()
 
 
 class LockstepParticipant:

@@ -119,6 +119,7 @@ class ResetRequest(Message):
     x: float = 0.0
     y: float = 0.0
     theta: float = 0.0
+    fresh_physics: bool = False  # sim only: rebuild the physics world (encoders restart at 0)
 
 
 class ResetReply(Message):
@@ -174,6 +175,7 @@ class Goal(Message):
 
 class GoalsRequest(Message):
     goals: list[Goal]
+    start_stamp_ns: StampNs = 0  # do not start before this sim time (0: at once)
 
 
 class GoalsReply(Message):

@@ -6,7 +6,7 @@ multicast scouting off, and a Zenoh session of its own connected to that port.
 
 from __future__ import annotations
 
-import os
+import json
 import signal
 import socket
 import subprocess
@@ -17,8 +17,10 @@ from pathlib import Path
 
 import pytest
 
+from services.launcher import ServiceProcess
 from shared.bus import Bus
 from shared.keys import Keys
+from shared.messages import ControllerStatus, GroundTruth, Odometry
 from shared.zenoh_session import build_config, open_session
 
 REPO = Path(__file__).resolve().parent.parent
@@ -28,41 +30,6 @@ def free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         return sock.getsockname()[1]
-
-
-class ServiceProcess:
-    """One `wheelmesh <command>` subprocess in its own process group."""
-
-    def __init__(self, command: list[str], log_path: Path, env: dict[str, str] | None = None):
-        self.command = command
-        self.log_path = log_path
-        self._log = log_path.open("wb")
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "services.cli", *command],
-            cwd=REPO, stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-            start_new_session=True, env={**os.environ, **(env or {})},
-        )
-
-    @property
-    def output(self) -> str:
-        return self.log_path.read_text(errors="replace")
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
-    def stop(self, sig: int = signal.SIGINT, timeout: float = 15.0) -> int:
-        """Signal the whole group, wait, kill stragglers; the exit status."""
-        if self.proc.poll() is None:
-            try:
-                os.killpg(self.proc.pid, sig)
-                self.proc.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-                self.proc.wait()
-            except ProcessLookupError:
-                pass
-        self._log.close()
-        return self.proc.returncode
 
 
 class Mesh:
@@ -79,7 +46,7 @@ class Mesh:
     def start(self, name: str, *args: str, hub: bool = False) -> ServiceProcess:
         command = name.split(":")[0]
         where = ["--listen", self.endpoint] if hub else ["--connect", self.endpoint]
-        service = ServiceProcess([command, *where, *args], self.tmp_path / f"{name}.log")
+        service = ServiceProcess(name, [command, *where, *args], self.tmp_path / f"{name}.log")
         self.services[name] = service
         return service
 
@@ -109,6 +76,28 @@ def mesh(tmp_path: Path) -> Iterator[Mesh]:
         local.close()
 
 
+class Tap:
+    """A passive subscriber keeping every odometry and ground-truth message by stamp."""
+
+    def __init__(self, endpoint: str):
+        self.bus = Bus(open_session(build_config(connect=[endpoint])))
+        self.keys = Keys()
+        self.odom: dict[int, Odometry] = {}
+        self.truth: dict[int, GroundTruth] = {}
+        self.status: ControllerStatus | None = None
+        self.bus.subscribe(self.keys.odom, Odometry, lambda m: self.odom.__setitem__(m.stamp_ns, m))
+        self.bus.subscribe(self.keys.ground_truth, GroundTruth, lambda m: self.truth.__setitem__(m.stamp_ns, m))
+        self.bus.subscribe(self.keys.controller_status, ControllerStatus, lambda m: setattr(self, "status", m))
+
+    def close(self):
+        self.bus.close()
+
+
+def run_cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=REPO, capture_output=True,
+                          text=True, timeout=timeout, stdin=subprocess.DEVNULL)
+
+
 def wait_for(predicate: Callable[[], object], timeout: float = 10.0, interval: float = 0.05, what: str = ""):
     """Poll until `predicate()` is truthy; its value, or AssertionError after `timeout`."""
     deadline = time.monotonic() + timeout
@@ -118,3 +107,27 @@ def wait_for(predicate: Callable[[], object], timeout: float = 10.0, interval: f
             return value
         time.sleep(interval)
     raise AssertionError(f"timed out after {timeout:g} s waiting for {what or predicate}")
+
+
+def run_up_and_mission(tmp_path: Path, *up_args: str, laps: int = 1) -> tuple[dict, list[Odometry], Tap]:
+    """`wheelmesh up` (lockstep, as fast as possible) + `wheelmesh mission boxes`, with a
+    tap on the mesh; the summary, the odometry stream of the mission, and the tap."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    run_dir = tmp_path / "run"
+    up = ServiceProcess("up", ["up", "--endpoint", endpoint, "--run-dir", str(run_dir), "--no-record",
+                               "--realtime-factor", "0", *up_args], tmp_path / "up.log")
+    tap = None
+    try:
+        wait_for(lambda: "running; run directory" in up.output, timeout=60, what="wheelmesh up")
+        tap = Tap(endpoint)
+        mission = run_cli("mission", "boxes", "--laps", str(laps), "--connect", endpoint, "--run-dir", str(run_dir))
+        assert mission.returncode == 0, mission.stderr[-3000:]
+        summary = json.loads((run_dir / "summary.json").read_text())
+        start, end = summary["initial"]["stamp_ns"], summary["final"]["stamp_ns"]
+        stream = [tap.odom[s] for s in sorted(tap.odom) if start <= s <= end]
+    finally:
+        if tap:
+            tap.close()
+        status = up.stop(signal.SIGINT, timeout=30)
+    assert status == 0, up.output
+    return summary, stream, tap

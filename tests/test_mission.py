@@ -7,14 +7,11 @@ import math
 import signal
 import subprocess
 import sys
-import threading
 
 import pytest
-from conftest import REPO, Mesh, free_port, wait_for
+from conftest import Mesh, free_port, run_cli, run_up_and_mission, wait_for
 
-from services.launcher import ServiceProcess
-from shared.bus import Bus, RequestError
-from shared.keys import Keys
+from shared.bus import RequestError
 from shared.messages import (
     ControllerStatus,
     Goal,
@@ -27,66 +24,28 @@ from shared.messages import (
     Odometry,
     ServiceStats,
 )
-from shared.zenoh_session import build_config, open_session
 
 pytestmark = pytest.mark.integration
 
 
-class Tap:
-    """A passive subscriber keeping every odometry and ground-truth message by stamp."""
-
-    def __init__(self, endpoint: str):
-        self.bus = Bus(open_session(build_config(connect=[endpoint])))
-        self.keys = Keys()
-        self.odom: dict[int, Odometry] = {}
-        self.truth: dict[int, GroundTruth] = {}
-        self.status: ControllerStatus | None = None
-        self.bus.subscribe(self.keys.odom, Odometry, lambda m: self.odom.__setitem__(m.stamp_ns, m))
-        self.bus.subscribe(self.keys.ground_truth, GroundTruth, lambda m: self.truth.__setitem__(m.stamp_ns, m))
-        self.bus.subscribe(self.keys.controller_status, ControllerStatus, lambda m: setattr(self, "status", m))
-
-    def close(self):
-        self.bus.close()
-
-
-def run_cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "services.cli", *args], cwd=REPO, capture_output=True,
-                          text=True, timeout=timeout, stdin=subprocess.DEVNULL)
-
-
 def test_one_open_loop_lap_through_up_and_mission(tmp_path):
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    summary, _stream, tap = run_up_and_mission(tmp_path)
     run_dir = tmp_path / "run"
-    up = ServiceProcess("up", ["up", "--endpoint", endpoint, "--run-dir", str(run_dir), "--no-record",
-                               "--realtime-factor", "0"], tmp_path / "up.log")
-    tap = None
-    try:
-        wait_for(lambda: "running; run directory" in up.output, timeout=60, what="wheelmesh up")
-        tap = Tap(endpoint)
-        mission = run_cli("mission", "boxes", "--laps", "1", "--connect", endpoint, "--run-dir", str(run_dir))
-        assert mission.returncode == 0, mission.stderr
-        assert "Table 3" in mission.stdout
-        summary = json.loads((run_dir / "summary.json").read_text())
-        for moment in ("initial", "final"):
-            stamp = summary[moment]["stamp_ns"]
-            # The summary's poses are exactly the messages of that instant.
-            assert summary[moment]["true"]["x"] == tap.truth[stamp].x
-            assert summary[moment]["odom"]["theta"] == tap.odom[stamp].theta
-        assert summary["initial"]["true"] == pytest.approx({"x": 0, "y": 0, "theta": 0}, abs=1e-3)
-        assert summary["mode"] == "open-loop"
-        assert [lap["lap"] for lap in summary["laps"]] == [1]
-        # Open loop on the nominal robot ends within a few cm of the start (seed: 0.53 m after 10).
-        assert summary["closure"]["true_distance_from_start_m"] < 0.05
-        markers = [json.loads(line) for line in (run_dir / "markers.jsonl").read_text().splitlines()]
-        # One per FORWARD, between the two the mission takes for Table 3.
-        assert [m["label"] for m in markers] == ["mission start", *(f"lap 1 leg {i}" for i in range(1, 5)),
-                                                 "mission end"]
-        assert summary["markers"] == 4
-    finally:
-        if tap:
-            tap.close()
-        status = up.stop(signal.SIGINT, timeout=30)
-    assert status == 0, up.output
+    for moment in ("initial", "final"):
+        stamp = summary[moment]["stamp_ns"]
+        # The summary's poses are exactly the messages of that instant.
+        assert summary[moment]["true"]["x"] == tap.truth[stamp].x
+        assert summary[moment]["odom"]["theta"] == tap.odom[stamp].theta
+    assert summary["initial"]["true"] == pytest.approx({"x": 0, "y": 0, "theta": 0}, abs=1e-3)
+    assert summary["mode"] == "open-loop"
+    assert [lap["lap"] for lap in summary["laps"]] == [1]
+    # Open loop on the nominal robot ends within a few cm of the start (seed: 0.53 m after 10).
+    assert summary["closure"]["true_distance_from_start_m"] < 0.05
+    markers = [json.loads(line) for line in (run_dir / "markers.jsonl").read_text().splitlines()]
+    # One per FORWARD, between the two the mission takes for Table 3.
+    assert [m["label"] for m in markers] == ["mission start", *(f"lap 1 leg {i}" for i in range(1, 5)),
+                                             "mission end"]
+    assert summary["markers"] == 4
     for service in ("sim", "odometry", "controller", "markers"):
         assert "session closed" in (run_dir / f"{service}.log").read_text()
 

@@ -17,6 +17,7 @@ import logging
 import math
 import queue
 import time
+from collections.abc import Callable
 
 from services.sim.physics import Physics
 from services.sim.world import BOXES, COURSE_CORNERS, TrueRobot
@@ -86,21 +87,24 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise ConfigError(f"true robot: {exc}") from exc
     with ServiceContext(args, "sim", hub=True) as ctx:
-        physics = Physics(robot, physics_hz=args.physics_hz, gui=args.gui)
+        simulator = Simulator(ctx, lambda: Physics(robot, physics_hz=args.physics_hz, gui=args.gui), args,
+                              steps_per_tick=round(steps))
         try:
-            Simulator(ctx, physics, args, steps_per_tick=round(steps)).run()
+            simulator.run()
         except LockstepStalled as exc:
             log.error("%s", exc)
             return 1
         finally:
-            physics.close()
+            simulator.physics.close()
     return 0
 
 
 class Simulator:
-    def __init__(self, ctx: ServiceContext, physics: Physics, args: argparse.Namespace, *, steps_per_tick: int):
+    def __init__(self, ctx: ServiceContext, new_physics: Callable[[], Physics], args: argparse.Namespace, *,
+                 steps_per_tick: int):
         self.ctx = ctx
-        self.physics = physics
+        self.new_physics = new_physics
+        self.physics = new_physics()
         self.steps_per_tick = steps_per_tick
         self.physics_hz = args.physics_hz
         self.control_hz = args.control_hz
@@ -108,7 +112,7 @@ class Simulator:
         self.lockstep = args.lockstep
         self.lockstep_timeout = args.lockstep_timeout
         self.command_timeout_ns = int(args.command_timeout * 1e9)
-        self.joint_names = list(physics.robot.joints)
+        self.joint_names = list(self.physics.robot.joints)
 
         self.tick = 0
         self.steps = 0
@@ -284,6 +288,12 @@ class Simulator:
     def _reset(self, request: ResetRequest) -> ResetReply:
         if not all(math.isfinite(value) for value in (request.x, request.y, request.theta)):
             raise BadRequest(f"reset pose must be finite, got ({request.x}, {request.y}, {request.theta})")
+        if request.fresh_physics:
+            # A new PyBullet world: no solver warm start or contact cache carries over,
+            # so what follows is the same whatever ran before (deterministic missions).
+            # Its encoders restart at zero, bit for bit: reset the odometry with it.
+            self.physics.close()
+            self.physics = self.new_physics()
         self.physics.place(request.x, request.y, request.theta)
         self.command = WheelCommand(left=0.0, right=0.0)
         log.info("robot placed at (%.3f, %.3f, %.3f)", request.x, request.y, request.theta)
