@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "up": ("services.launcher", "start every service as its own process and supervise them"),
     "mission": ("services.mission", "client: drive the seed's laps around the boxes, print Table 3"),
     "calibrate": ("services.calibrate", "estimate wheel radii and separation by driving: seed, least squares, UMBmark"),
+    "bench": ("services.bench", "benchmarks: mesh overhead, messaging, odometry accuracy, cost growth"),
     "demo": ("services.demo", "the main job: up + mission boxes --laps 10 + clean shutdown"),
 }
 

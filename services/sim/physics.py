@@ -19,13 +19,13 @@ from pathlib import Path
 
 
 def _import_pybullet_quietly():
-    """pybullet prints its build time on stdout at import; keep stdout for what users asked."""
+    """pybullet prints its build time on stderr at import: keep it out of our output."""
     try:
-        fd = sys.stdout.fileno()
-    except (AttributeError, OSError, ValueError):  # no real stdout (e.g. captured)
+        fd = sys.stderr.fileno()
+    except (AttributeError, OSError, ValueError):  # no real stderr (e.g. captured)
         import pybullet
         return pybullet
-    sys.stdout.flush()
+    sys.stderr.flush()
     saved = os.dup(fd)
     try:
         with open(os.devnull, "wb") as devnull:

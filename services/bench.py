@@ -1,0 +1,385 @@
+"""`wheelmesh bench`: where wheelmesh stands, measured side by side in one run.
+
+1. Mesh overhead: wall time of N laps through the full mesh in lockstep (every service
+   of `wheelmesh demo`, recorder included) against an in-process loop that steps the
+   same world with the same controller and the same odometry math for the same number
+   of physics steps.
+2. Messaging: throughput and latency of the typed publish/subscribe (shared/bus.py, a
+   joint-state message) against bare zenoh-python with raw bytes of the same size.
+3. Odometry accuracy on one joint-state stream of a ten-lap mission: the seed's method
+   (Euler on wheel velocities sampled by a 20 Hz timer) against ours (exact arc on
+   encoder positions).
+4. Cost growth: mesh wall time per simulated second against the control rate and the
+   number of laps, with the slope of a linear fit.
+Prints a table and writes bench.json. Not part of the tests: figures, not pass/fail.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import queue
+import shutil
+import socket
+import statistics
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import msgspec
+import numpy as np
+import zenoh
+
+from services.launcher import Mesh, MeshOptions
+from services.mission import BoxesMission, boxes_goals
+from shared.bus import Bus
+from shared.calibration import fit_least_squares
+from shared.goal_executor import CLOSED_LOOP, OPEN_LOOP, GoalExecutor
+from shared.kinematics import ArcOdometry, EulerVelocityOdometry, wrap_angle
+from shared.messages import JointStates
+from shared.params import RobotParams
+from shared.service import ConfigError
+from shared.zenoh_session import build_config, open_session
+
+SEED_TIMER_S = 0.05  # the seed's odometry node integrated on a 20 Hz timer
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--laps", default="1,2,5,10", help="lap counts for the overhead and growth runs")
+    parser.add_argument("--rates", default="30,60,120,240", help="control rates (Hz) for the growth runs, 1 lap")
+    parser.add_argument("--messages", type=int, default=20000, help="messages per throughput run")
+    parser.add_argument("--pings", type=int, default=2000, help="round trips per latency run")
+    parser.add_argument("--output", type=Path, default=Path("bench.json"))
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        laps = [int(v) for v in args.laps.split(",")]
+        rates = [int(v) for v in args.rates.split(",")]
+    except ValueError as exc:
+        raise ConfigError(f"--laps and --rates take comma-separated integers: {exc}") from exc
+    if any(r <= 0 or 240 % r for r in rates) or any(n < 1 for n in laps):
+        raise ConfigError("--rates must divide 240 Hz and --laps be positive")
+    results: dict = {"machine": machine()}
+    print(f"machine: {results['machine']['cpu']}, {results['machine']['cores']} cores", flush=True)
+    results["messaging"] = messaging(args.messages, args.pings)
+    print_messaging(results["messaging"])
+    results["laps"] = [mesh_against_bare(n, 60) for n in laps]
+    results["rates"] = [mesh_against_bare(1, rate) for rate in rates if rate != 60] + \
+        [row for row in results["laps"] if row["laps"] == 1]
+    results["rates"].sort(key=lambda row: row["control_hz"])
+    print_overhead(results)
+    results["growth"] = growth(results)
+    print_growth(results["growth"])
+    results["odometry"] = odometry_accuracy(max(10, max(laps)))
+    print_odometry(results["odometry"])
+    args.output.write_text(json.dumps(results, indent=2) + "\n")
+    print(f"\nwrote {args.output}")
+    return 0
+
+
+def machine() -> dict:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version()}
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+# -- 1 and 4: the mesh against the bare loop -------------------------------------------------
+
+
+def mesh_against_bare(laps: int, control_hz: int) -> dict:
+    run_dir = Path(tempfile.mkdtemp(prefix="wheelmesh-bench-"))
+    options = MeshOptions(endpoint=f"tcp/127.0.0.1:{_free_port()}", run_dir=run_dir, realtime_factor=0.0,
+                          sim_args=[f"--control-hz={control_hz}"])
+    mesh = Mesh(options)
+    mesh.start()
+    try:
+        mesh.wait_ready()
+        summary = BoxesMission(mesh.bus, mesh.keys, progress=lambda _line: None).run(laps)
+    finally:
+        mesh.stop()
+        shutil.rmtree(run_dir, ignore_errors=True)
+    ticks = round(summary["sim_time_s"] * control_hz)
+    bare_s = bare_loop(laps, control_hz, ticks)
+    row = {"laps": laps, "control_hz": control_hz, "sim_time_s": summary["sim_time_s"], "ticks": ticks,
+           "mesh_wall_s": summary["wall_time_s"], "bare_wall_s": bare_s,
+           "ratio": summary["wall_time_s"] / bare_s,
+           "mesh_wall_per_sim_s": summary["wall_time_s"] / summary["sim_time_s"]}
+    print(f"  {laps} lap(s) at {control_hz} Hz: mesh {row['mesh_wall_s']:.1f} s, bare {bare_s:.1f} s", flush=True)
+    return row
+
+
+def bare_loop(laps: int, control_hz: int, ticks: int) -> float:
+    """The same physics steps, controller and odometry math in one process, no messaging."""
+    from services.sim.physics import Physics
+    from services.sim.world import TrueRobot
+
+    physics = Physics(TrueRobot(), physics_hz=240.0)
+    executor = GoalExecutor(RobotParams(), mode=OPEN_LOOP)
+    executor.add_goals(boxes_goals(laps))
+    odometry = ArcOdometry(RobotParams().geometry)
+    steps = 240 // control_hz
+    start = time.perf_counter()
+    for tick in range(ticks):
+        stamp = tick * steps * 1_000_000_000 // 240
+        positions, _velocities = physics.wheel_states()
+        physics.pose()
+        odometry.update(stamp, *positions)
+        left, right, _ = executor.step(stamp)
+        physics.set_wheel_rates(left, right)
+        physics.step(steps)
+    elapsed = time.perf_counter() - start
+    physics.close()
+    return elapsed
+
+
+def growth(results: dict) -> dict:
+    def fit(xs, ys):
+        if len(set(xs)) < 2:
+            return {"slope": float("nan"), "intercept": float("nan"), "r2": float("nan")}
+        slope, intercept = np.polyfit(xs, ys, 1)
+        predicted = np.polyval([slope, intercept], xs)
+        ss_res = float(np.sum((np.asarray(ys) - predicted) ** 2))
+        ss_tot = float(np.sum((np.asarray(ys) - np.mean(ys)) ** 2)) or 1.0
+        return {"slope": float(slope), "intercept": float(intercept), "r2": 1.0 - ss_res / ss_tot}
+
+    laps = results["laps"]
+    rates = results["rates"]
+    return {
+        "wall_s_per_lap": fit([r["laps"] for r in laps], [r["mesh_wall_s"] for r in laps]),
+        "wall_per_sim_s_per_hz": fit([r["control_hz"] for r in rates], [r["mesh_wall_per_sim_s"] for r in rates]),
+    }
+
+
+# -- 2: messaging ------------------------------------------------------------------------------
+
+
+def _sessions() -> tuple[zenoh.Session, zenoh.Session]:
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    publisher = open_session(build_config(listen=[endpoint], hub=True))
+    subscriber = open_session(build_config(connect=[endpoint]))
+    time.sleep(0.5)
+    return publisher, subscriber
+
+
+def _joint_states(i: int) -> JointStates:
+    return JointStates(stamp_ns=i * 16_666_667, name=["left_wheel_joint", "right_wheel_joint"],
+                       position=[0.001 * i, 0.002 * i], velocity=[3.0, 3.0])
+
+
+def messaging(count: int, pings: int) -> dict:
+    sample = msgspec.msgpack.encode(_joint_states(1))
+    out = {"payload_bytes": len(sample)}
+    for kind in ("typed", "raw"):
+        out[kind] = {"throughput": _throughput(kind, count), "latency": _latency(kind, pings)}
+    return out
+
+
+def _throughput(kind: str, count: int) -> dict:
+    pub_session, sub_session = _sessions()
+    received = [0]
+    done = threading.Event()
+    raw_payload = msgspec.msgpack.encode(_joint_states(1))
+    try:
+        if kind == "typed":
+            pub_bus, sub_bus = Bus(pub_session), Bus(sub_session)
+
+            def on_message(_m: JointStates) -> None:
+                received[0] += 1
+                if received[0] == count:
+                    done.set()
+
+            sub_bus.subscribe("bench/joint_states", JointStates, on_message)
+            time.sleep(0.5)
+            publisher = pub_bus.publisher("bench/joint_states")
+            messages = [_joint_states(i) for i in range(count)]
+            start = time.perf_counter()
+            for message in messages:
+                publisher.put(message)
+        else:
+            def on_sample(_s) -> None:
+                received[0] += 1
+                if received[0] == count:
+                    done.set()
+
+            subscriber = sub_session.declare_subscriber("bench/raw", on_sample)
+            time.sleep(0.5)
+            publisher = pub_session.declare_publisher("bench/raw", congestion_control=zenoh.CongestionControl.BLOCK)
+            start = time.perf_counter()
+            for _ in range(count):
+                publisher.put(raw_payload)
+        done.wait(60)
+        elapsed = time.perf_counter() - start
+        if kind == "raw":
+            subscriber.undeclare()
+    finally:
+        pub_session.close()
+        sub_session.close()
+    return {"messages": count, "received": received[0], "lost": count - received[0],
+            "messages_per_s": received[0] / elapsed}
+
+
+def _latency(kind: str, pings: int) -> dict:
+    """Round trips through an echo on a second session; one-way = round trip / 2."""
+    a, b = _sessions()
+    replies: queue.SimpleQueue = queue.SimpleQueue()
+    raw_payload = msgspec.msgpack.encode(_joint_states(1))
+    try:
+        if kind == "typed":
+            bus_a, bus_b = Bus(a), Bus(b)
+            echo = bus_b.publisher("bench/pong")
+            bus_b.subscribe("bench/ping", JointStates, echo.put)
+            bus_a.subscribe("bench/pong", JointStates, replies.put)
+            ping = bus_a.publisher("bench/ping")
+            send = lambda i: ping.put(_joint_states(i))  # noqa: E731
+        else:
+            echo_pub = b.declare_publisher("bench/rawpong", congestion_control=zenoh.CongestionControl.BLOCK)
+            b.declare_subscriber("bench/rawping", lambda s: echo_pub.put(s.payload.to_bytes()))
+            a.declare_subscriber("bench/rawpong", lambda s: replies.put(s.payload.to_bytes()))
+            ping_pub = a.declare_publisher("bench/rawping", congestion_control=zenoh.CongestionControl.BLOCK)
+            send = lambda _i: ping_pub.put(raw_payload)  # noqa: E731
+        time.sleep(0.5)
+        for i in range(50):  # warm up
+            send(i)
+            replies.get(timeout=5)
+        samples = []
+        for i in range(pings):
+            start = time.perf_counter()
+            send(i)
+            replies.get(timeout=5)
+            samples.append((time.perf_counter() - start) / 2 * 1e6)
+    finally:
+        a.close()
+        b.close()
+    samples.sort()
+    return {"p50_us": samples[len(samples) // 2], "p99_us": samples[int(len(samples) * 0.99)],
+            "mean_us": statistics.fmean(samples)}
+
+
+# -- 3: odometry accuracy ----------------------------------------------------------------------
+
+
+ACCURACY_ROBOT = {"radius_left": 0.0505, "radius_right": 0.0495, "separation": 0.33}  # true, unknown to both
+CALIBRATION_SEGMENTS = [(3.0, 3.0), (-1.0, 1.0), (1.0, -1.0), (2.0, 3.0), (3.0, 1.5), (0.5, 2.5)] * 2
+
+
+def _least_squares_in_process(physics) -> RobotParams:
+    """The least-squares calibration of `wheelmesh calibrate`, on an in-process drive."""
+    columns = {"dphi_left": [], "dphi_right": [], "dtheta": [], "distance": []}
+    for left, right in CALIBRATION_SEGMENTS:
+        physics.place(0.0, 0.0, 0.0)
+        previous = (physics.wheel_states()[0], physics.pose())
+        physics.set_wheel_rates(left, right)
+        for _ in range(120):  # 2 s at 60 Hz
+            physics.step(4)
+            current = (physics.wheel_states()[0], physics.pose())
+            (wheels0, (x0, y0, t0, *_)), (wheels1, (x1, y1, t1, *_)) = previous, current
+            dtheta = wrap_angle(t1 - t0)
+            mid = t0 + dtheta / 2
+            columns["dphi_left"].append(wheels1[0] - wheels0[0])
+            columns["dphi_right"].append(wheels1[1] - wheels0[1])
+            columns["dtheta"].append(dtheta)
+            columns["distance"].append((x1 - x0) * math.cos(mid) + (y1 - y0) * math.sin(mid))
+            previous = current
+    fit = fit_least_squares(*(np.asarray(columns[k]) for k in ("dphi_left", "dphi_right", "dtheta", "distance")))
+    return RobotParams(radius_left=fit.radius_left, radius_right=fit.radius_right, separation=fit.separation,
+                       method="least squares")
+
+
+def odometry_accuracy(laps: int) -> dict:
+    """One joint-state stream (60 Hz) of a ten-lap mission of a robot whose true geometry is
+    not the nominal one, integrated both ways: the seed's (nominal r and l, Euler on the
+    wheel velocities sampled by a 20 Hz timer) and ours (calibrated, exact arc on the
+    encoder positions). The robot drives the laps closed loop on our odometry."""
+    from services.sim.physics import Physics
+    from services.sim.world import TrueRobot
+
+    calibration_world = Physics(TrueRobot(**ACCURACY_ROBOT), physics_hz=240.0)
+    calibrated = _least_squares_in_process(calibration_world)
+    calibration_world.close()
+    physics = Physics(TrueRobot(**ACCURACY_ROBOT), physics_hz=240.0)
+    executor = GoalExecutor(calibrated, mode=CLOSED_LOOP)
+    executor.add_goals(boxes_goals(laps))
+    ours = ArcOdometry(calibrated.geometry)
+    seed = EulerVelocityOdometry(RobotParams().geometry)
+    next_timer_ns = 0
+    tick = 0
+    while True:
+        stamp = tick * 4 * 1_000_000_000 // 240
+        positions, velocities = physics.wheel_states()  # the seed's node kept the latest velocities
+        ours.update(stamp, *positions)
+        while next_timer_ns <= stamp:
+            seed.step(SEED_TIMER_S, *velocities)
+            next_timer_ns += int(SEED_TIMER_S * 1e9)
+        left, right, _ = executor.step(stamp, (ours.x, ours.y, ours.theta))
+        if executor.idle:
+            break
+        physics.set_wheel_rates(left, right)
+        physics.step(4)
+        tick += 1
+    x, y, theta, _v, _omega = physics.pose()
+    physics.close()
+    rows = {}
+    for name, estimate in (("seed (nominal, Euler on 20 Hz velocities)", seed),
+                           ("wheelmesh (calibrated, exact arc on encoders)", ours)):
+        error = math.hypot(estimate.x - x, estimate.y - y)
+        rows[name] = {"end_error_m": error, "heading_error_rad": abs(wrap_angle(estimate.theta - theta)),
+                      "error_per_m": error / ours.distance}
+    seed_row, ours_row = rows.values()
+    return {"laps": laps, "path_m": ours.distance, "ticks": tick, "true_robot": ACCURACY_ROBOT,
+            "calibrated": {"radius_left": calibrated.radius_left, "radius_right": calibrated.radius_right,
+                           "separation": calibrated.separation},
+            "methods": rows, "ratio": seed_row["end_error_m"] / max(ours_row["end_error_m"], 1e-12)}
+
+
+# -- printing ----------------------------------------------------------------------------------
+
+
+def print_messaging(m: dict) -> None:
+    print(f"\nmessaging ({m['payload_bytes']}-byte joint-state message, two sessions over loopback TCP)")
+    print(f"{'':<8}{'msg/s':>12}{'lost':>7}{'p50 us':>9}{'p99 us':>9}")
+    for kind in ("typed", "raw"):
+        t, lat = m[kind]["throughput"], m[kind]["latency"]
+        print(f"{kind:<8}{t['messages_per_s']:>12.0f}{t['lost']:>7}{lat['p50_us']:>9.1f}{lat['p99_us']:>9.1f}")
+    print(f"typed/raw throughput {m['typed']['throughput']['messages_per_s'] / m['raw']['throughput']['messages_per_s']:.2f}x, "
+          f"latency p50 {m['typed']['latency']['p50_us'] / m['raw']['latency']['p50_us']:.2f}x")
+
+
+def print_overhead(results: dict) -> None:
+    print(f"\nmesh overhead (lockstep, all services) against the bare in-process loop")
+    print(f"{'laps':>5}{'Hz':>6}{'sim s':>9}{'mesh s':>9}{'bare s':>9}{'ratio':>8}{'mesh s/sim s':>14}")
+    for row in results["laps"] + [r for r in results["rates"] if r["control_hz"] != 60]:
+        print(f"{row['laps']:>5}{row['control_hz']:>6}{row['sim_time_s']:>9.1f}{row['mesh_wall_s']:>9.1f}"
+              f"{row['bare_wall_s']:>9.2f}{row['ratio']:>8.1f}{row['mesh_wall_per_sim_s']:>14.4f}")
+
+
+def print_growth(g: dict) -> None:
+    laps, rates = g["wall_s_per_lap"], g["wall_per_sim_s_per_hz"]
+    print(f"\ncost growth: {laps['slope']:.2f} s of wall time per lap (R^2 {laps['r2']:.4f}); "
+          f"{rates['slope'] * 1000:.3f} ms of wall per sim second per Hz of control rate (R^2 {rates['r2']:.4f})")
+
+
+def print_odometry(o: dict) -> None:
+    t = o["true_robot"]
+    print(f"\nodometry on one {o['laps']}-lap joint-state stream ({o['path_m']:.1f} m) of a robot with true "
+          f"r_L {t['radius_left']}, r_R {t['radius_right']}, b {t['separation']} m")
+    for name, row in o["methods"].items():
+        print(f"  {name:<44} end error {row['end_error_m']:.4f} m, heading {row['heading_error_rad']:.4f} rad, "
+              f"{row['error_per_m'] * 1000:.3f} mm per m")
+    print(f"  ratio (seed / wheelmesh end error): {o['ratio']:.1f}x")
