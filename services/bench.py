@@ -23,7 +23,6 @@ import os
 import platform
 import queue
 import shutil
-import socket
 import statistics
 import tempfile
 import threading
@@ -43,7 +42,7 @@ from shared.kinematics import ArcOdometry, EulerVelocityOdometry, wrap_angle
 from shared.messages import JointStates
 from shared.params import RobotParams
 from shared.service import ConfigError
-from shared.zenoh_session import build_config, open_session
+from shared.zenoh_session import build_config, free_port, open_session
 
 SEED_TIMER_S = 0.05  # the seed's odometry node integrated on a 20 Hz timer
 
@@ -94,18 +93,12 @@ def machine() -> dict:
     return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version()}
 
 
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
 # -- 1 and 4: the mesh against the bare loop -------------------------------------------------
 
 
 def mesh_against_bare(laps: int, control_hz: int) -> dict:
     run_dir = Path(tempfile.mkdtemp(prefix="wheelmesh-bench-"))
-    options = MeshOptions(endpoint=f"tcp/127.0.0.1:{_free_port()}", run_dir=run_dir, realtime_factor=0.0,
+    options = MeshOptions(endpoint=f"tcp/127.0.0.1:{free_port()}", run_dir=run_dir, realtime_factor=0.0,
                           sim_args=[f"--control-hz={control_hz}"])
     mesh = Mesh(options)
     mesh.start()
@@ -171,7 +164,7 @@ def growth(results: dict) -> dict:
 
 
 def _sessions() -> tuple[zenoh.Session, zenoh.Session]:
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     publisher = open_session(build_config(listen=[endpoint], hub=True))
     subscriber = open_session(build_config(connect=[endpoint]))
     time.sleep(0.5)

@@ -39,7 +39,7 @@ from shared.kinematics import ArcOdometry, wrap_angle
 from shared.messages import Goal, ResetReply, ResetRequest, SimInfo
 from shared.params import RobotParams, dump_params
 from shared.service import ConfigError
-from shared.zenoh_session import build_config, open_session
+from shared.zenoh_session import build_config, free_port, open_session
 
 log = logging.getLogger("wheelmesh.calibrate")
 SEED_RATE, SEED_DURATION = 1.0, 4.0  # rad/s, s: the seed's experiment
@@ -63,28 +63,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.runs < 3 or args.segments < 3 or args.umbmark_runs < 1 or not 0.5 <= args.side <= 5:
         raise ConfigError("need --runs >= 3, --segments >= 3, --umbmark-runs >= 1, 0.5 <= --side <= 5")
-    endpoint = args.endpoint or f"tcp/127.0.0.1:{_free_port()}"
-    sim = ServiceProcess("sim", ["sim", "--listen", endpoint, "--lockstep", "--realtime-factor", "0",
-                                 *args.sim_arg], args.log_dir / "sim.log")
-    bus = Bus(open_session(build_config(connect=[endpoint])))
-    try:
-        session = Calibration(bus, Keys(), progress=lambda line: print(line, file=sys.stderr, flush=True))
-        report = session.run(args.runs, args.segments, args.umbmark_runs, args.side, random.Random(args.seed))
-    finally:
-        bus.close()
-        sim.stop()
-    args.output.write_bytes(dump_params(report.params))
-    print_report(report)
-    print(f"\nwrote {args.output}: use it with --params {args.output}")
+    calibrate(args.output, sim_args=args.sim_arg, log_dir=args.log_dir, endpoint=args.endpoint, runs=args.runs,
+              segments=args.segments, umbmark_runs=args.umbmark_runs, side=args.side, seed=args.seed)
     return 0
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
+def calibrate(output: Path, *, sim_args: list[str], log_dir: Path, endpoint: str | None = None, runs: int = 10,
+              segments: int = 40, umbmark_runs: int = 5, side: float = 2.0, seed: int = 1) -> Report:
+    """The whole procedure against a simulator of its own; prints the report, writes `output`."""
+    endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
+    sim = ServiceProcess("sim", ["sim", "--listen", endpoint, "--lockstep", "--realtime-factor", "0", *sim_args],
+                         log_dir / "calibration-sim.log")
+    bus = Bus(open_session(build_config(connect=[endpoint])))
+    try:
+        session = Calibration(bus, Keys(), progress=lambda line: print(line, file=sys.stderr, flush=True))
+        report = session.run(runs, segments, umbmark_runs, side, random.Random(seed))
+    finally:
+        bus.close()
+        sim.stop()
+    output.parent.mkdir(parents=True, exist_ok=True)
+    output.write_bytes(dump_params(report.params))
+    print_report(report)
+    print(f"\nwrote {output}: use it with --params {output}")
+    return report
 
 
 @dataclass

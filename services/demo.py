@@ -13,6 +13,7 @@ import logging
 import signal
 import threading
 
+from services.calibrate import calibrate
 from services.launcher import Mesh, ServiceDied, add_mesh_arguments, mesh_options
 from services.mission import BoxesMission, print_report, write_summary
 from shared.service import ConfigError
@@ -24,12 +25,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_mesh_arguments(parser, realtime_default=0.0)  # minutes, not the seed's 21
     parser.add_argument("--laps", type=int, default=10, help="laps around the boxes (default 10)")
     parser.add_argument("--timeout", type=float, default=3600.0, help="wall seconds before giving up")
+    parser.add_argument("--calibrate", action="store_true",
+                        help="run `wheelmesh calibrate` on this robot first and use its calibration.toml")
 
 
 def run(args: argparse.Namespace) -> int:
     if not 1 <= args.laps <= 1000:
         raise ConfigError("--laps must be between 1 and 1000")
     options = mesh_options(args)
+    if args.calibrate:
+        path = options.run_dir / "calibration.toml"
+        calibrate(path, sim_args=options.sim_args, log_dir=options.run_dir)
+        options.params = str(path)
     stop = threading.Event()
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: stop.set())

@@ -98,17 +98,18 @@ class Keys:
     def stats(self, service: str) -> str:
         return self._key(f"{service}/stats")
 
-    # lockstep
+    # lockstep: under a verbatim chunk (`@`), which `**` does not match, so that the
+    # per-tick protocol traffic does not reach every `wheelmesh/<robot>/**` subscriber.
     @property
     def lockstep_participants(self) -> str:
-        return self._key("lockstep/participants/*")
+        return self._key("@lockstep/participants/*")
 
     def lockstep_participant(self, name: str) -> str:
-        return self._key(f"lockstep/participants/{name}")
+        return self._key(f"@lockstep/participants/{name}")
 
     @property
     def lockstep_acks(self) -> str:
-        return self._key("lockstep/ack/*")
+        return self._key("@lockstep/ack/*")
 
     def lockstep_ack(self, name: str) -> str:
-        return self._key(f"lockstep/ack/{name}")
+        return self._key(f"@lockstep/ack/{name}")

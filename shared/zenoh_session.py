@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import socket
 import time
 
 import zenoh
@@ -97,6 +98,13 @@ def config_from_args(args: argparse.Namespace, *, hub: bool = False) -> zenoh.Co
         multicast_scouting=args.multicast_scouting,
         hub=hub,
     )
+
+
+def free_port() -> int:
+    """A TCP port on loopback that nothing listens on right now."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
 
 
 def open_session(config: zenoh.Config) -> zenoh.Session:

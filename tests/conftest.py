@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -21,15 +20,9 @@ from services.launcher import ServiceProcess
 from shared.bus import Bus
 from shared.keys import Keys
 from shared.messages import ControllerStatus, GroundTruth, Odometry
-from shared.zenoh_session import build_config, open_session
+from shared.zenoh_session import build_config, free_port, open_session
 
 REPO = Path(__file__).resolve().parent.parent
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 class Mesh:
