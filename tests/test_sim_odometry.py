@@ -10,13 +10,16 @@ from __future__ import annotations
 
 import math
 import signal
+import subprocess
+import sys
 
 import msgspec
 import pytest
 import zenoh
-from conftest import Mesh, wait_for
+from conftest import REPO, Mesh, wait_for
 
 from services.wheel_driver import LockstepWheelDriver
+from shared.lockstep import LockstepParticipant
 from shared.kinematics import wrap_angle
 from shared.messages import ServiceStats, SimInfo, WheelCommand
 
@@ -156,3 +159,17 @@ def test_sim_and_odometry_stop_cleanly_on_sigterm(mesh: Mesh):
     wait_for(lambda: "participant left: odometry" in sim.output, timeout=10, what="odometry to leave")
     assert sim.stop(signal.SIGTERM) == 0
     assert "session closed" in sim.output and "session closed" in odometry.output
+
+
+def test_a_participant_that_stops_answering_stops_the_sim_naming_it(mesh: Mesh):
+    sim = mesh.start_sim("--lockstep-timeout", "2")
+    LockstepParticipant(mesh.bus, mesh.keys, "sleepy")  # joins, never answers
+    assert sim.proc.wait(timeout=30) == 1
+    assert "participant(s) sleepy did not answer tick 0" in sim.output
+
+
+def test_an_invalid_flag_is_one_line_not_a_traceback():
+    result = subprocess.run([sys.executable, "-m", "services.cli", "sim", "--control-hz", "7"], cwd=REPO,
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2
+    assert result.stderr.strip() == "wheelmesh sim: error: --control-hz 7 must be positive and divide --physics-hz 240"

@@ -1,0 +1,41 @@
+"""The Zenoh flags: defaults that let services started by hand find each other."""
+
+import json
+
+import pytest
+
+from shared.zenoh_session import DEFAULT_ENDPOINT, ZenohConfigError, build_config
+
+
+def setting(config, key):
+    return json.loads(config.get_json(key))
+
+
+def test_by_hand_the_sim_listens_on_7447_and_the_others_connect_there(monkeypatch):
+    monkeypatch.delenv("ZENOH_CONFIG", raising=False)
+    hub, service = build_config(hub=True), build_config()
+    assert DEFAULT_ENDPOINT == "tcp/127.0.0.1:7447"
+    assert setting(hub, "listen/endpoints") == [DEFAULT_ENDPOINT]
+    assert setting(service, "connect/endpoints") == [DEFAULT_ENDPOINT]
+    assert setting(service, "listen/endpoints") == ["tcp/127.0.0.1:0"]  # loopback only
+    for config in (hub, service):
+        assert setting(config, "scouting/multicast/enabled") is False
+
+
+def test_flags_and_files_override_the_defaults(tmp_path, monkeypatch):
+    monkeypatch.delenv("ZENOH_CONFIG", raising=False)
+    client = build_config(mode="client", connect=["tcp/10.0.0.5:7447"])
+    assert setting(client, "mode") == "client"
+    assert setting(client, "connect/endpoints") == ["tcp/10.0.0.5:7447"]
+    path = tmp_path / "zenoh.json5"
+    path.write_text('{ mode: "peer", listen: { endpoints: ["tcp/127.0.0.1:9999"] } }')
+    monkeypatch.setenv("ZENOH_CONFIG", str(path))
+    from_env = build_config()
+    assert setting(from_env, "listen/endpoints") == ["tcp/127.0.0.1:9999"]
+
+
+def test_a_broken_config_file_is_one_clear_error(tmp_path):
+    path = tmp_path / "broken.json5"
+    path.write_text("{ mode: ")
+    with pytest.raises(ZenohConfigError, match="cannot load Zenoh config"):
+        build_config(config_file=str(path))
