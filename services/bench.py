@@ -355,7 +355,7 @@ def print_messaging(m: dict) -> None:
 
 
 def print_overhead(results: dict) -> None:
-    print(f"\nmesh overhead (lockstep, all services) against the bare in-process loop")
+    print("\nmesh overhead (lockstep, all services) against the bare in-process loop")
     print(f"{'laps':>5}{'Hz':>6}{'sim s':>9}{'mesh s':>9}{'bare s':>9}{'ratio':>8}{'mesh s/sim s':>14}")
     for row in results["laps"] + [r for r in results["rates"] if r["control_hz"] != 60]:
         print(f"{row['laps']:>5}{row['control_hz']:>6}{row['sim_time_s']:>9.1f}{row['mesh_wall_s']:>9.1f}"

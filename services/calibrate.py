@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 
+import msgspec
 import numpy as np
 
 from services.launcher import ServiceProcess
@@ -241,8 +242,6 @@ class Calibration:
 
 
 def _with(params: RobotParams, **changes) -> RobotParams:
-    import msgspec
-
     return msgspec.structs.replace(params, **changes)
 
 

@@ -245,15 +245,16 @@ def run(args: argparse.Namespace) -> int:
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: stop.set())
     mesh.start()
+    status = 0
     try:
         mesh.wait_ready()
         print(f"wheelmesh up: {', '.join(mesh.services)} running; run directory {mesh.options.run_dir}",
               flush=True)
         while not stop.wait(0.5):
             mesh.check_alive()
-    except ServiceDied as exc:
+    except (ServiceDied, RuntimeError) as exc:
         log.error("%s; stopping the rest", exc)
+        status = 1
+    finally:
         mesh.stop()
-        return 1
-    mesh.stop()
-    return 0
+    return status

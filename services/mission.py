@@ -21,8 +21,8 @@ from pathlib import Path
 
 from shared.bus import Bus, RequestError
 from shared.keys import Keys
-from shared.lockstep import LockstepHold
 from shared.kinematics import wrap_angle
+from shared.lockstep import LockstepHold
 from shared.messages import (
     ControllerStatus,
     Goal,

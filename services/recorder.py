@@ -28,6 +28,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from services.trajectory_png import draw_trajectories
 from shared.bus import QueryEvent, RequestError
 from shared.messages import (
     ControllerStatus,
@@ -40,7 +41,6 @@ from shared.messages import (
 )
 from shared.pose_history import PoseHistory
 from shared.service import ServiceContext, add_service_arguments
-from services.trajectory_png import draw_trajectories
 
 log = logging.getLogger("wheelmesh.recorder")
 TIMELINE = "sim_time"

@@ -16,7 +16,6 @@ from shared.keys import Keys
 from shared.lockstep import LockstepParticipant
 from shared.messages import Clock, GroundTruth, JointStates, Odometry, WheelCommand
 
-
 RECOVER_AFTER_S = 0.5  # wall time to wait for a stream before asking for its latest value
 
 

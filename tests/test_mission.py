@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 import signal
 import subprocess
 import sys
@@ -13,7 +12,6 @@ from conftest import Mesh, free_port, run_cli, run_up_and_mission, wait_for
 
 from shared.bus import RequestError
 from shared.messages import (
-    ControllerStatus,
     Goal,
     GoalsReply,
     GoalsRequest,
@@ -21,7 +19,6 @@ from shared.messages import (
     Marker,
     MarkerList,
     MarkRequest,
-    Odometry,
     ServiceStats,
 )
 

@@ -40,9 +40,9 @@ def last_translation(path: Path, entity: str) -> list[float]:
         batch = chunk.to_record_batch()
         times = batch.column("sim_time").cast(pyarrow.int64()).to_pylist()
         translations = batch.column("Transform3D:translation").to_pylist()
-        for time, translation in zip(times, translations, strict=True):
-            if last_time is None or time >= last_time:
-                last_time, last = time, translation[0]
+        for stamp, translation in zip(times, translations, strict=True):
+            if last_time is None or stamp >= last_time:
+                last_time, last = stamp, translation[0]
     return last
 
 

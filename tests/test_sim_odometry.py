@@ -19,9 +19,9 @@ import zenoh
 from conftest import REPO, Mesh, wait_for
 
 from services.wheel_driver import LockstepWheelDriver
-from shared.lockstep import LockstepParticipant
 from shared.kinematics import wrap_angle
-from shared.messages import ServiceStats, SimInfo, WheelCommand
+from shared.lockstep import LockstepParticipant
+from shared.messages import ServiceStats, SimInfo
 
 pytestmark = pytest.mark.integration
 
