@@ -67,8 +67,12 @@ def run(args: argparse.Namespace) -> int:
     if not 1 <= args.laps <= 1000:
         raise ConfigError("--laps must be between 1 and 1000")
     with ServiceContext(args, "mission") as ctx:
-        summary = BoxesMission(ctx.bus, ctx.keys, stop=ctx.stop).run(
-            args.laps, timeout=args.timeout, ready_timeout=args.ready_timeout)
+        try:
+            summary = BoxesMission(ctx.bus, ctx.keys, stop=ctx.stop).run(
+                args.laps, timeout=args.timeout, ready_timeout=args.ready_timeout)
+        except (TimeoutError, RequestError, RuntimeError) as exc:
+            print(f"wheelmesh mission: error: {exc}", file=sys.stderr)
+            return 1
     if summary is None:
         return 130
     write_summary(summary, args.run_dir)

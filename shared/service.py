@@ -20,6 +20,7 @@ from shared.messages import ServiceStats
 from shared.zenoh_session import add_zenoh_arguments, config_from_args, open_session, wait_for_links_to_settle
 
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
+FIRST_LINK_TIMEOUT_S = 30.0  # a service started before its hub waits this long for it
 
 
 class ConfigError(ValueError):
@@ -48,6 +49,7 @@ class ServiceContext:
         except ValueError as exc:
             raise ConfigError(str(exc)) from exc
         self._config = config_from_args(args, hub=hub)
+        self._hub = hub
         self.stop = threading.Event()
         self.bus: Bus | None = None
 
@@ -57,7 +59,7 @@ class ServiceContext:
         self.bus = Bus(open_session(self._config))
         # Let gossip link us to the peers already there before we declare anything, so
         # that being ready (answering queries) means receiving everything.
-        wait_for_links_to_settle(self.bus.session)
+        wait_for_links_to_settle(self.bus.session, first_link_timeout=0.0 if self._hub else FIRST_LINK_TIMEOUT_S)
         self.log.info("session %s open", self.bus.session.info.zid())
         return self
 

@@ -114,8 +114,11 @@ def open_session(config: zenoh.Config) -> zenoh.Session:
         raise ZenohConfigError(f"cannot open Zenoh session: {exc}") from exc
 
 
-def wait_for_links_to_settle(session: zenoh.Session, *, quiet: float = 0.3, timeout: float = 3.0) -> None:
-    """Wait until the session's set of linked peers and routers stops changing.
+def wait_for_links_to_settle(
+    session: zenoh.Session, *, quiet: float = 0.3, timeout: float = 3.0, first_link_timeout: float = 0.0
+) -> None:
+    """Wait until the session's set of linked peers and routers stops changing (after
+    waiting up to `first_link_timeout` for a first link, e.g. to a hub not up yet).
 
     Gossip links newcomers to each other directly; what is published on a link in the
     moment it comes up can miss subscriptions that are still being declared over it.
@@ -125,6 +128,9 @@ def wait_for_links_to_settle(session: zenoh.Session, *, quiet: float = 0.3, time
         info = session.info
         return {str(z) for z in info.peers_zid()} | {str(z) for z in info.routers_zid()}
 
+    first_deadline = time.monotonic() + first_link_timeout
+    while not linked() and time.monotonic() < first_deadline:
+        time.sleep(0.05)
     deadline = time.monotonic() + timeout
     last, last_change = linked(), time.monotonic()
     while time.monotonic() - last_change < quiet and time.monotonic() < deadline:

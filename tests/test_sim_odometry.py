@@ -12,6 +12,7 @@ import math
 import signal
 import subprocess
 import sys
+import time
 
 import msgspec
 import pytest
@@ -21,7 +22,7 @@ from conftest import REPO, Mesh, wait_for
 from services.wheel_driver import LockstepWheelDriver
 from shared.kinematics import wrap_angle
 from shared.lockstep import LockstepParticipant
-from shared.messages import ServiceStats, SimInfo
+from shared.messages import GroundTruth, ServiceStats, SimInfo
 
 pytestmark = pytest.mark.integration
 
@@ -173,3 +174,14 @@ def test_an_invalid_flag_is_one_line_not_a_traceback():
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 2
     assert result.stderr.strip() == "wheelmesh sim: error: --control-hz 7 must be positive and divide --physics-hz 240"
+
+
+def test_services_started_before_the_simulator_join_its_lockstep(mesh: Mesh):
+    mesh.start("odometry")
+    mesh.start("controller")
+    time.sleep(1.5)  # as under docker compose or a launcher: the hub comes up last
+    sim = mesh.start_sim()
+    clocks: list[int] = []
+    mesh.bus.subscribe(mesh.keys.ground_truth, GroundTruth, lambda m: clocks.append(m.stamp_ns))
+    wait_for(lambda: clocks and clocks[-1] > 2_000_000_000, timeout=30, what="2 s of sim time")
+    assert "participant joined: controller" in sim.output and "participant joined: odometry" in sim.output

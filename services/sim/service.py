@@ -38,6 +38,7 @@ from shared.params import NOMINAL_RADIUS, NOMINAL_SEPARATION
 from shared.service import ConfigError, ServiceContext, add_service_arguments
 
 log = logging.getLogger("wheelmesh.sim")
+REPEAT_TICK_AFTER_S = 1.0  # wall s a lockstep tick waits before it is published again
 
 
 class LockstepStalled(RuntimeError):
@@ -191,6 +192,7 @@ class Simulator:
         self._handle_pending()
         stamp = self.stamp_ns
         deadline = time.monotonic() + self.lockstep_timeout
+        repeat_at = time.monotonic() + REPEAT_TICK_AFTER_S
         announced_empty = False
         while not self.ctx.stop.is_set():
             if not self.acked:
@@ -206,6 +208,12 @@ class Simulator:
                     return
                 if not late:
                     late = ["(the wheel command announced for this tick)"]
+                if time.monotonic() > repeat_at:
+                    # A state published in the moment a link came up can be missed;
+                    # receivers treat a repeated stamp as no motion.
+                    log.info("lockstep: repeating tick %d for %s", self.tick, ", ".join(sorted(late)))
+                    self._publish_state()
+                    repeat_at = time.monotonic() + REPEAT_TICK_AFTER_S
                 if time.monotonic() > deadline:
                     raise LockstepStalled(
                         f"lockstep: participant(s) {', '.join(sorted(late))} did not answer tick "
