@@ -36,7 +36,7 @@ import zenoh
 from services.launcher import Mesh, MeshOptions
 from services.mission import BoxesMission, boxes_goals
 from shared.bus import Bus
-from shared.calibration import fit_least_squares
+from shared.calibration import fit_least_squares, pose_increment
 from shared.goal_executor import CLOSED_LOOP, OPEN_LOOP, GoalExecutor
 from shared.kinematics import ArcOdometry, EulerVelocityOdometry, wrap_angle
 from shared.messages import JointStates
@@ -282,13 +282,12 @@ def _least_squares_in_process(physics) -> RobotParams:
         for _ in range(120):  # 2 s at 60 Hz
             physics.step(4)
             current = (physics.wheel_states()[0], physics.pose())
-            (wheels0, (x0, y0, t0, *_)), (wheels1, (x1, y1, t1, *_)) = previous, current
-            dtheta = wrap_angle(t1 - t0)
-            mid = t0 + dtheta / 2
+            (wheels0, pose0), (wheels1, pose1) = previous, current
+            dtheta, distance = pose_increment(pose0[:3], pose1[:3])
             columns["dphi_left"].append(wheels1[0] - wheels0[0])
             columns["dphi_right"].append(wheels1[1] - wheels0[1])
             columns["dtheta"].append(dtheta)
-            columns["distance"].append((x1 - x0) * math.cos(mid) + (y1 - y0) * math.sin(mid))
+            columns["distance"].append(distance)
             previous = current
     fit = fit_least_squares(*(np.asarray(columns[k]) for k in ("dphi_left", "dphi_right", "dtheta", "distance")))
     return RobotParams(radius_left=fit.radius_left, radius_right=fit.radius_right, separation=fit.separation,

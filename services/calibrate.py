@@ -32,7 +32,7 @@ import numpy as np
 from services.launcher import ServiceProcess
 from services.wheel_driver import LockstepWheelDriver, Snapshot
 from shared.bus import Bus, RequestError
-from shared.calibration import fit_least_squares, seed_estimate, umbmark
+from shared.calibration import fit_least_squares, pose_increment, seed_estimate, umbmark
 from shared.goal_executor import CLOSED_LOOP, GoalExecutor
 from shared.inverse_kinematics import DRIVE_WHEEL_SPEED, ROTATE_WHEEL_SPEED
 from shared.keys import Keys
@@ -246,13 +246,12 @@ def _with(params: RobotParams, **changes) -> RobotParams:
 
 
 def _add_observation(columns: dict[str, list[float]], before: Snapshot, after: Snapshot) -> None:
-    dtheta = wrap_angle(after.truth.theta - before.truth.theta)
-    mid = before.truth.theta + dtheta / 2
-    dx, dy = after.truth.x - before.truth.x, after.truth.y - before.truth.y
+    dtheta, distance = pose_increment((before.truth.x, before.truth.y, before.truth.theta),
+                                      (after.truth.x, after.truth.y, after.truth.theta))
     columns["dphi_left"].append(after.joints.position[0] - before.joints.position[0])
     columns["dphi_right"].append(after.joints.position[1] - before.joints.position[1])
     columns["dtheta"].append(dtheta)
-    columns["distance"].append(dx * math.cos(mid) + dy * math.sin(mid))
+    columns["distance"].append(distance)
 
 
 def odometry_error(trace: list[Snapshot], params: RobotParams) -> tuple[float, float]:

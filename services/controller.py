@@ -76,6 +76,7 @@ class ControllerService:
         self.mark = mark
         self.last_tick = -1
         self.pending_tick: Clock | None = None
+        self.last_command: WheelCommand | None = None
         self.last_status_state: tuple | None = None
         self.last_status_ns = 0
         self.odom: Odometry | None = None  # the newest
@@ -109,6 +110,9 @@ class ControllerService:
             if event.tick > self.last_tick:
                 self.last_tick = event.tick
                 self.pending_tick = event
+            elif self.lockstep.answered(event.stamp_ns) and self.last_command is not None:
+                self.command_pub.put(self.last_command)
+                self.lockstep.ack_again()
         elif isinstance(event, Odometry):
             self.recent_odom[event.stamp_ns] = event
             if len(self.recent_odom) > RECENT_ODOM:
@@ -130,7 +134,8 @@ class ControllerService:
             left, right, finished = 0.0, 0.0, []  # no odometry yet: hold still
         else:
             left, right, finished = self.executor.step(clock.stamp_ns, pose)
-        self.command_pub.put(WheelCommand(left=left, right=right, stamp_ns=clock.stamp_ns))
+        self.last_command = WheelCommand(left=left, right=right, stamp_ns=clock.stamp_ns)
+        self.command_pub.put(self.last_command)
         self._publish_status(clock.stamp_ns, left, right)
         for event in finished:
             self._on_finished(event)

@@ -56,6 +56,7 @@ class LockstepWheelDriver:
         self.joints: JointStates | None = None
         self.odom: Odometry | None = None
         self.control_period_ns: int | None = None
+        self._last_command: WheelCommand | None = None
 
     def _next(self, timeout: float | None = None) -> object:
         try:
@@ -82,10 +83,14 @@ class LockstepWheelDriver:
         elif isinstance(event, Odometry):
             self.odom = event
         elif isinstance(event, Clock):
-            # A repeated tick is the sim re-publishing for a late joiner; our answer to
-            # it (if we gave one) still stands.
             if self.clock is None or event.tick > self.clock.tick:
                 return event
+            # A repeat: the sim is still waiting on this tick. If we answered it, what we
+            # sent may have found no subscriber yet (a link just up): send it again.
+            if self.lockstep.answered(event.stamp_ns):
+                if self._last_command is not None and self._last_command.stamp_ns == event.stamp_ns:
+                    self.command_pub.put(self._last_command)
+                self.lockstep.ack_again()
         return None
 
     def next_tick(self) -> Clock:
@@ -122,7 +127,8 @@ class LockstepWheelDriver:
 
     def command(self, left: float, right: float) -> None:
         """Command the current tick and acknowledge it (the sim then steps)."""
-        self.command_pub.put(WheelCommand(left=left, right=right, stamp_ns=self.clock.stamp_ns))
+        self._last_command = WheelCommand(left=left, right=right, stamp_ns=self.clock.stamp_ns)
+        self.command_pub.put(self._last_command)
         self.lockstep.ack(self.clock.stamp_ns, commanded=True)
 
     def start(self) -> Snapshot:

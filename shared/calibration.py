@@ -45,6 +45,16 @@ def seed_estimate(dx: list[float], dtheta: list[float], wheel_rate: float, durat
     return SeedEstimate(dx_median, mad(dx), dtheta_median, mad(dtheta), radius, separation)
 
 
+def pose_increment(before: tuple[float, float, float], after: tuple[float, float, float]) -> tuple[float, float]:
+    """(heading change rad, distance m along the mid heading) between two true poses
+    (x, y, theta) one tick apart: the observations least squares fits."""
+    x0, y0, theta0 = before
+    x1, y1, theta1 = after
+    dtheta = math.remainder(theta1 - theta0, 2 * math.pi)
+    mid = theta0 + dtheta / 2
+    return dtheta, (x1 - x0) * math.cos(mid) + (y1 - y0) * math.sin(mid)
+
+
 @dataclass(frozen=True)
 class LeastSquaresFit:
     radius_left: float

@@ -64,9 +64,20 @@ class LockstepParticipant:
         # Declare the ack publisher before the token: when the sim sees the token, our
         # acknowledgements (and the subscriptions declared before this) already route.
         self._ack = bus.publisher(keys.lockstep_ack(name), must_arrive=True)
+        self._last: TickAck | None = None
         wait_for_links_to_settle(bus.session)
         bus.declare_token(keys.lockstep_participant(name))
 
     def ack(self, stamp_ns: int, *, commanded: bool = False) -> None:
         """Done with this tick; `commanded` if a wheel command stamped `stamp_ns` was sent."""
-        self._ack.put(TickAck(stamp_ns=stamp_ns, participant=self.name, commanded=commanded))
+        self._last = TickAck(stamp_ns=stamp_ns, participant=self.name, commanded=commanded)
+        self._ack.put(self._last)
+
+    def answered(self, stamp_ns: int) -> bool:
+        """Whether we already acknowledged this tick. The sim repeats a tick it is still
+        waiting on: what we sent in the moment our links came up may have found no
+        subscriber yet, so a repeat of an answered tick is answered again."""
+        return self._last is not None and self._last.stamp_ns == stamp_ns
+
+    def ack_again(self) -> None:
+        self._ack.put(self._last)

@@ -14,7 +14,7 @@ import pytest
 from conftest import REPO, Mesh
 
 from services.calibrate import Calibration, odometry_error
-from shared.calibration import fit_least_squares, seed_estimate, umbmark
+from shared.calibration import fit_least_squares, pose_increment, seed_estimate, umbmark
 from shared.goal_executor import CLOSED_LOOP, GoalExecutor
 from shared.kinematics import ArcOdometry, WheelGeometry, integrate_arc
 from shared.messages import Goal
@@ -45,6 +45,13 @@ def test_least_squares_recovers_an_asymmetric_robot_exactly_from_exact_data():
     fit = fit_least_squares(dphi_left, dphi_right, dtheta, distance)
     assert (fit.radius_left, fit.radius_right, fit.separation) == pytest.approx((0.0505, 0.0495, 0.33), abs=1e-12)
     assert fit.rms_heading_residual < 1e-12
+
+
+def test_pose_increment_measures_along_the_mid_heading_and_wraps():
+    assert pose_increment((0.0, 0.0, math.pi / 2), (0.0, 1.0, math.pi / 2)) == pytest.approx((0.0, 1.0))
+    # across the +-pi seam: from 3.1 rad to -3.1 rad is +0.083 rad, not -6.2
+    dtheta, _ = pose_increment((0.0, 0.0, 3.1), (0.0, 0.0, -3.1))
+    assert dtheta == pytest.approx(2 * math.pi - 6.2)
 
 
 def _square_end(believed: RobotParams, true: WheelGeometry, side: float, clockwise: bool) -> tuple[float, float]:
