@@ -20,10 +20,6 @@ class WheelGeometry:
     radius_right: float  # m
     separation: float  # m, between the wheels' contact points
 
-    @classmethod
-    def symmetric(cls, radius: float, separation: float) -> WheelGeometry:
-        return cls(radius, radius, separation)
-
 
 def wrap_angle(theta: float) -> float:
     """Wrap to [-pi, pi)."""

@@ -215,6 +215,3 @@ def yaw_to_quaternion(theta: float) -> tuple[float, float, float, float]:
     """(x, y, z, w) of a rotation by `theta` about +z."""
     return (0.0, 0.0, math.sin(theta / 2.0), math.cos(theta / 2.0))
 
-
-def quaternion_to_yaw(x: float, y: float, z: float, w: float) -> float:
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
