@@ -1,1 +1,2 @@
-"""The wheelmesh processes: each module or sub-package is one service or client."""
+"""wheelmesh's programs: mesh nodes (`services.nodes`) and tools (`services.tools`),
+dispatched by `services.cli`."""

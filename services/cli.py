@@ -11,22 +11,29 @@ import argparse
 import importlib
 import sys
 
-from shared.params import ParamsError
-from shared.service import ConfigError, setup_logging
-from shared.zenoh_session import ZenohConfigError
+import zenoh
+
+from shared.contract.params import ParamsError
+from shared.mesh.service import ConfigError, setup_logging
+from shared.mesh.session import ZenohConfigError
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "sim": ("services.sim.service", "the PyBullet simulator: wheel commands in; clock, joints, truth out"),
-    "odometry": ("services.odometry", "odometry estimator: joint states in; odom and odom->base_link out"),
-    "controller": ("services.controller", "wheel controller: goals in; wheel commands out (open or closed loop)"),
-    "markers": ("services.markers", "marker recorder: the seed's mark_position, every marker kept"),
-    "recorder": ("services.recorder", "Rerun recorder: everything under the robot's prefix into a .rrd file"),
-    "router": ("services.router", "a Zenoh router, for services in client mode (docker compose)"),
-    "up": ("services.launcher", "start every service as its own process and supervise them"),
-    "mission": ("services.mission", "client: drive the seed's laps around the boxes, print Table 3"),
-    "calibrate": ("services.calibrate", "estimate wheel radii and separation by driving: seed, least squares, UMBmark"),
-    "bench": ("services.bench", "benchmarks: mesh overhead, messaging, odometry accuracy, cost growth"),
-    "demo": ("services.demo", "the main job: up + mission boxes --laps 10 + clean shutdown"),
+    # mesh nodes
+    "sim": ("services.nodes.sim.service", "the PyBullet simulator: wheel commands in; clock, joints, truth out"),
+    "odometry": ("services.nodes.odometry", "odometry estimator: joint states in; odom and odom->base_link out"),
+    "controller": ("services.nodes.controller",
+                   "wheel controller: goals in; wheel commands out (open or closed loop)"),
+    "markers": ("services.nodes.markers", "markers service: the seed's mark_position, every marker kept"),
+    "recorder": ("services.nodes.recorder.service",
+                 "Rerun recorder: everything under the robot's prefix into a .rrd file"),
+    # tools
+    "router": ("services.tools.router", "a Zenoh router, for services in client mode (docker compose)"),
+    "up": ("services.tools.up", "start every service as its own process and supervise them"),
+    "mission": ("services.tools.mission", "client: drive the seed's laps around the boxes, print Table 3"),
+    "calibrate": ("services.tools.calibrate",
+                  "estimate wheel radii and separation by driving: seed, least squares, UMBmark"),
+    "bench": ("services.tools.bench", "benchmarks: mesh overhead, messaging, odometry accuracy, cost growth"),
+    "demo": ("services.tools.demo", "the main job: up + mission boxes --laps 10 + clean shutdown"),
 }
 
 
@@ -49,6 +56,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser(command if command in COMMANDS else None)
     args = parser.parse_args(argv)
     setup_logging(getattr(args, "log_level", None))
+    # Zenoh's own log (Rust side): errors only unless RUST_LOG asks for more.
+    zenoh.init_log_from_env_or("error")
     run = importlib.import_module(COMMANDS[args.command][0]).run
     try:
         return run(args)

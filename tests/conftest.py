@@ -16,16 +16,16 @@ from pathlib import Path
 
 import pytest
 
-from services.launcher import ServiceProcess
-from shared.bus import Bus
-from shared.keys import Keys
-from shared.messages import ControllerStatus, GroundTruth, Odometry
-from shared.zenoh_session import build_config, free_port, open_session
+from shared.contract.keys import Keys
+from shared.contract.messages import ControllerStatus, GroundTruth, Odometry, ServiceStats
+from shared.mesh.bus import Bus
+from shared.mesh.session import build_config, free_port, open_session
+from shared.mesh.supervision import ServiceProcess
 
 REPO = Path(__file__).resolve().parent.parent
 
 
-class Mesh:
+class LocalMesh:
     """The test's view of a local mesh: its services and its own session."""
 
     def __init__(self, tmp_path: Path):
@@ -53,6 +53,11 @@ class Mesh:
             self._bus = Bus(open_session(config))
         return self._bus
 
+    def wait_until_answering(self, *services: str, timeout: float = 30.0) -> None:
+        """Until each service answers its `<service>/stats` (it is subscribed and serving)."""
+        for service in services:
+            self.bus.request_when_answering(self.keys.stats(service), None, ServiceStats, timeout=timeout)
+
     def close(self) -> None:
         if self._bus is not None:
             self._bus.close()
@@ -61,8 +66,8 @@ class Mesh:
 
 
 @pytest.fixture
-def mesh(tmp_path: Path) -> Iterator[Mesh]:
-    local = Mesh(tmp_path)
+def mesh(tmp_path: Path) -> Iterator[LocalMesh]:
+    local = LocalMesh(tmp_path)
     try:
         yield local
     finally:

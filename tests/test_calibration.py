@@ -11,14 +11,15 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import REPO, Mesh
 
-from services.calibrate import Calibration, odometry_error
-from shared.calibration import fit_least_squares, pose_increment, seed_estimate, umbmark
-from shared.goal_executor import CLOSED_LOOP, GoalExecutor
-from shared.kinematics import ArcOdometry, WheelGeometry, integrate_arc
-from shared.messages import Goal
-from shared.params import ParamsError, RobotParams, load_params
+from services.tools.calibration import Calibration, odometry_error
+from shared.contract.messages import Goal
+from shared.contract.params import ParamsError, RobotParams, load_params
+from shared.core.calibration import fit_least_squares, pose_increment, seed_estimate, umbmark
+from shared.core.goal_executor import CLOSED_LOOP, GoalExecutor
+from shared.core.kinematics import ArcOdometry, WheelGeometry, integrate_arc
+
+from conftest import REPO, LocalMesh
 
 ASYMMETRIC = WheelGeometry(radius_left=0.0505, radius_right=0.0495, separation=0.33)
 
@@ -57,7 +58,7 @@ def test_pose_increment_measures_along_the_mid_heading_and_wraps():
 def _square_end(believed: RobotParams, true: WheelGeometry, side: float, clockwise: bool) -> tuple[float, float]:
     """An ideal robot of geometry `true` driving a square on odometry of `believed`."""
     period = 16_666_667
-    executor = GoalExecutor(believed, mode=CLOSED_LOOP)
+    executor = GoalExecutor(believed.geometry, mode=CLOSED_LOOP)
     turn = -math.pi / 2 if clockwise else math.pi / 2
     executor.add_goals([Goal(x=side, y=0.0), Goal(x=0.0, y=0.0, theta=turn)] * 4)
     odometry = ArcOdometry(believed.geometry)
@@ -115,7 +116,7 @@ def test_a_bad_parameter_file_stops_a_service_with_one_line(tmp_path):
 
 
 @pytest.mark.integration
-def test_calibrating_an_asymmetric_robot_through_the_mesh(mesh: Mesh):
+def test_calibrating_an_asymmetric_robot_through_the_mesh(mesh: LocalMesh):
     """True left radius 0.0505 m, right 0.0495 m, separation 0.33 m, never read by the
     calibration. Least squares must find them within 0.2 % (1e-4 m on a radius, 5e-4 m on
     the separation): the sphere-contact wheels have no effective offset to speak of, and
@@ -143,7 +144,7 @@ def test_calibrating_an_asymmetric_robot_through_the_mesh(mesh: Mesh):
 
 
 @pytest.mark.integration
-def test_the_seed_method_on_the_nominal_robot_gives_the_seeds_r_and_l(mesh: Mesh):
+def test_the_seed_method_on_the_nominal_robot_gives_the_seeds_r_and_l(mesh: LocalMesh):
     mesh.start_sim()
     calibration = Calibration(mesh.bus, mesh.keys, progress=lambda _line: None)
     calibration.driver.start()

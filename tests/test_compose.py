@@ -16,10 +16,11 @@ from pathlib import Path
 
 import pytest
 import yaml
-from conftest import REPO, free_port, wait_for
 
 from services.cli import build_parser
-from services.launcher import ServiceProcess
+from shared.mesh.supervision import ServiceProcess
+
+from conftest import REPO, free_port, wait_for
 
 COMPOSE = yaml.safe_load((REPO / "docker-compose.yml").read_text())
 SERVICES = COMPOSE["services"]
@@ -38,7 +39,7 @@ def test_compose_has_a_router_every_service_and_a_one_shot_mission():
     for name, service in SERVICES.items():
         assert service.get("init") is True, name
         if name != "router":
-            assert ["--zenoh-mode", "client"] == service["command"][service["command"].index("--zenoh-mode"):][:2]
+            assert service["command"][service["command"].index("--zenoh-mode"):][:2] == ["--zenoh-mode", "client"]
             assert "./runs:/app/runs" in service["volumes"]
 
 

@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import pytest
+
 from conftest import run_up_and_mission
 
 pytestmark = pytest.mark.integration

@@ -8,11 +8,11 @@ import math
 
 import pytest
 
-from shared.goal_executor import CLOSED_LOOP, GoalExecutor
-from shared.inverse_kinematics import GoalError, goal_steps, plan_goal, validate_goal
-from shared.kinematics import ArcOdometry, WheelGeometry, wheel_rates_to_twist
-from shared.messages import Goal
-from shared.params import RobotParams
+from shared.contract.messages import Goal
+from shared.contract.params import RobotParams
+from shared.core.goal_executor import CLOSED_LOOP, GoalExecutor
+from shared.core.inverse_kinematics import GoalError, goal_steps, plan_goal, validate_goal
+from shared.core.kinematics import ArcOdometry, WheelGeometry, wheel_rates_to_twist
 
 GEOMETRY = WheelGeometry(0.05, 0.05, 0.32)
 V = 0.15
@@ -103,7 +103,7 @@ def run_open_loop(executor, ticks):
 
 
 def test_open_loop_executor_runs_actions_back_to_back_on_whole_ticks():
-    executor = GoalExecutor(RobotParams())
+    executor = GoalExecutor(RobotParams().geometry)
     executor.add_goals([Goal(x=0.0, y=1.5, theta=math.pi / 2, label="up")])
     pose, finished = run_open_loop(executor, 60 * 25)
     assert [f.kind for f in finished] == ["ROTATE", "FORWARD"]
@@ -118,7 +118,7 @@ def test_open_loop_executor_runs_actions_back_to_back_on_whole_ticks():
 def test_closed_loop_reaches_chained_targets_on_its_odometry():
     """A simulated robot whose wheels turn 2 % slower than commanded: open loop misses,
     closed loop still ends on every target, since it steers on the (exact) odometry."""
-    executor = GoalExecutor(RobotParams(), mode=CLOSED_LOOP)
+    executor = GoalExecutor(RobotParams().geometry, mode=CLOSED_LOOP)
     executor.add_goals([Goal(x=0.0, y=1.0, theta=math.pi / 2)] * 4)  # a 1 m square, CCW
     odometry = ArcOdometry(GEOMETRY)
     left_angle = right_angle = 0.0

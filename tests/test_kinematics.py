@@ -5,7 +5,7 @@ import math
 
 import pytest
 
-from shared.kinematics import (
+from shared.core.kinematics import (
     ArcOdometry,
     EulerVelocityOdometry,
     WheelGeometry,

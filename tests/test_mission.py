@@ -1,4 +1,4 @@
-"""The controller, the markers, the launcher and the mission through real processes."""
+"""The controller, the markers, `wheelmesh up` and the mission through real processes."""
 
 from __future__ import annotations
 
@@ -8,10 +8,8 @@ import subprocess
 import sys
 
 import pytest
-from conftest import Mesh, free_port, run_cli, run_up_and_mission, wait_for
 
-from shared.bus import RequestError
-from shared.messages import (
+from shared.contract.messages import (
     Goal,
     GoalsReply,
     GoalsRequest,
@@ -21,6 +19,9 @@ from shared.messages import (
     MarkRequest,
     ServiceStats,
 )
+from shared.mesh.bus import RequestError
+
+from conftest import LocalMesh, free_port, run_cli, run_up_and_mission, wait_for
 
 pytestmark = pytest.mark.integration
 
@@ -63,10 +64,10 @@ def test_closed_loop_demo_closes_the_lap_and_records_it(tmp_path):
     assert (run_dir / "mission.png").stat().st_size > 1000
 
 
-def test_a_bad_goal_gets_an_error_and_nothing_is_queued(mesh: Mesh):
+def test_a_bad_goal_gets_an_error_and_nothing_is_queued(mesh: LocalMesh):
     mesh.start_sim()
     mesh.start("controller")
-    wait_for(lambda: _answers(mesh, "controller"), timeout=30, what="controller")
+    mesh.wait_until_answering("controller")
     goals = [Goal(x=1.0, y=0.0), Goal(x=float("nan"), y=0.0)]
     with pytest.raises(RequestError, match="goal 1: x must be finite, got nan; no goal was queued"):
         mesh.bus.request(mesh.keys.controller_goals, GoalsRequest(goals=goals), GoalsReply)
@@ -79,19 +80,11 @@ def test_a_bad_goal_gets_an_error_and_nothing_is_queued(mesh: Mesh):
     assert (reply.accepted, reply.goals_total) == (1, 1)  # the refused batch left no trace
 
 
-def _answers(mesh: Mesh, service: str) -> bool:
-    try:
-        mesh.bus.request(mesh.keys.stats(service), None, ServiceStats, timeout=1.0)
-        return True
-    except RequestError:
-        return False
-
-
-def test_killing_the_controller_mid_drive_lets_the_command_timeout_stop_the_robot(mesh: Mesh):
+def test_killing_the_controller_mid_drive_lets_the_command_timeout_stop_the_robot(mesh: LocalMesh):
     mesh.start_sim("--command-timeout", "0.5")
     mesh.start("odometry")  # stays a lockstep participant, so time goes on
     controller = mesh.start("controller")
-    wait_for(lambda: _answers(mesh, "controller") and _answers(mesh, "odometry"), timeout=30, what="services")
+    mesh.wait_until_answering("controller", "odometry")
     truths: list[GroundTruth] = []
     mesh.bus.subscribe(mesh.keys.ground_truth, GroundTruth, truths.append)
     mesh.bus.request(mesh.keys.controller_goals, GoalsRequest(goals=[Goal(x=3.0, y=0.0)]), GoalsReply)
@@ -104,20 +97,20 @@ def test_killing_the_controller_mid_drive_lets_the_command_timeout_stop_the_robo
     assert "stopping the wheels" in mesh.services["sim"].output
 
 
-def test_markers_survive_a_restart_of_the_recorder(mesh: Mesh, tmp_path):
+def test_markers_survive_a_restart_of_the_markers_service(mesh: LocalMesh, tmp_path):
     markers_file = tmp_path / "markers.jsonl"
     mesh.start_sim()
     mesh.start("odometry")
-    recorder = mesh.start("markers", "--file", str(markers_file))
-    wait_for(lambda: _answers(mesh, "markers") and _answers(mesh, "odometry"), timeout=30, what="services")
+    markers = mesh.start("markers", "--file", str(markers_file))
+    mesh.wait_until_answering("markers", "odometry")
     wait_for(lambda: len(mesh.bus.request(mesh.keys.stats("markers"), None, ServiceStats).received) == 2,
-             timeout=30, what="poses reaching the marker recorder")
+             timeout=30, what="poses reaching the markers service")
     first = [mesh.bus.request(mesh.keys.markers_mark, MarkRequest(label=f"m{i}"), Marker) for i in range(3)]
     assert [m.index for m in first] == [0, 1, 2]
     assert all(m.odom is not None and m.truth is not None for m in first)
-    assert recorder.stop(signal.SIGTERM) == 0
+    assert markers.stop(signal.SIGTERM) == 0
     mesh.start("markers:again", "--file", str(markers_file))
-    wait_for(lambda: _answers(mesh, "markers"), timeout=30, what="the restarted recorder")
+    mesh.wait_until_answering("markers")
     reloaded = mesh.bus.request(mesh.keys.markers, None, MarkerList).markers
     assert reloaded == first
     assert mesh.bus.request(mesh.keys.markers_mark, MarkRequest(label="after"), Marker).index == 3

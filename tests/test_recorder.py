@@ -16,11 +16,12 @@ from pathlib import Path
 import pyarrow
 import pytest
 import rerun.chunk as rc
-from conftest import Mesh, wait_for
 
-from services.wheel_driver import LockstepWheelDriver
-from shared.bus import RequestError
-from shared.messages import GroundTruth, Marker, MarkRequest, Odometry, ServiceStats
+from shared.contract.messages import GroundTruth, Marker, MarkRequest, Odometry, ServiceStats
+from shared.mesh.bus import RequestError
+from shared.mesh.wheel_driver import LockstepWheelDriver
+
+from conftest import LocalMesh, wait_for
 
 pytestmark = pytest.mark.integration
 
@@ -51,13 +52,6 @@ def verify(path: Path) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=120)
 
 
-def recorder_ready(mesh: Mesh) -> bool:
-    try:
-        return bool(mesh.bus.request(mesh.keys.stats("recorder"), None, ServiceStats, timeout=1.0))
-    except RequestError:
-        return False
-
-
 def stamps_of(path: Path, entity: str) -> list[int]:
     stamps = []
     for chunk in rc.RrdReader(path).stream():
@@ -66,12 +60,12 @@ def stamps_of(path: Path, entity: str) -> list[int]:
     return stamps
 
 
-def test_recording_holds_every_sample_and_the_last_pose_and_verifies(mesh: Mesh, tmp_path: Path):
+def test_recording_holds_every_sample_and_the_last_pose_and_verifies(mesh: LocalMesh, tmp_path: Path):
     rrd = tmp_path / "mission.rrd"
     mesh.start_sim()  # no participant yet: time stands still
     mesh.start("markers", "--file", str(tmp_path / "markers.jsonl"))
     recorder = mesh.start("recorder", "--save", str(rrd))
-    wait_for(lambda: recorder_ready(mesh), timeout=30, what="the recorder")
+    mesh.wait_until_answering("recorder")
     odoms: list[Odometry] = []
     truths: list[GroundTruth] = []
     mesh.bus.subscribe(mesh.keys.odom, Odometry, odoms.append)
@@ -108,7 +102,7 @@ def test_recording_holds_every_sample_and_the_last_pose_and_verifies(mesh: Mesh,
     assert "recording finalised" in recorder.output
 
 
-def _caught_up(mesh: Mesh) -> ServiceStats | None:
+def _caught_up(mesh: LocalMesh) -> ServiceStats | None:
     """The recorder's stats once its counts stop changing (time is frozen)."""
     try:
         before = mesh.bus.request(mesh.keys.stats("recorder"), None, ServiceStats, timeout=2.0)
@@ -119,12 +113,12 @@ def _caught_up(mesh: Mesh) -> ServiceStats | None:
     return after if after.received == before.received else None
 
 
-def test_a_recording_stopped_with_sigterm_mid_stream_verifies(mesh: Mesh, tmp_path: Path):
+def test_a_recording_stopped_with_sigterm_mid_stream_verifies(mesh: LocalMesh, tmp_path: Path):
     rrd = tmp_path / "live.rrd"
     mesh.start_sim()
     mesh.start("odometry")  # the sim runs freely at the odometry's pace
     recorder = mesh.start("recorder", "--save", str(rrd))
-    wait_for(lambda: recorder_ready(mesh), timeout=30, what="the recorder")
+    mesh.wait_until_answering("recorder")
     wait_for(lambda: mesh.bus.request(mesh.keys.stats("recorder"), None, ServiceStats)
              .received.get(mesh.keys.odom, 0) > 500, timeout=30, what="data flowing")
     assert recorder.stop(signal.SIGTERM) == 0

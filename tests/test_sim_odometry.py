@@ -17,12 +17,13 @@ import time
 import msgspec
 import pytest
 import zenoh
-from conftest import REPO, Mesh, wait_for
 
-from services.wheel_driver import LockstepWheelDriver
-from shared.kinematics import wrap_angle
-from shared.lockstep import LockstepParticipant
-from shared.messages import GroundTruth, ServiceStats, SimInfo
+from shared.contract.messages import GroundTruth, ServiceStats, SimInfo
+from shared.core.kinematics import wrap_angle
+from shared.mesh.lockstep import LockstepParticipant
+from shared.mesh.wheel_driver import LockstepWheelDriver
+
+from conftest import REPO, LocalMesh, wait_for
 
 pytestmark = pytest.mark.integration
 
@@ -30,13 +31,13 @@ ODOM_POSITION_TOL = 0.002  # m
 ODOM_HEADING_TOL = 0.005  # rad
 
 
-def driver_for(mesh: Mesh, **kwargs) -> LockstepWheelDriver:
+def driver_for(mesh: LocalMesh, **kwargs) -> LockstepWheelDriver:
     driver = LockstepWheelDriver(mesh.bus, mesh.keys, timeout=20.0, **kwargs)
     driver.start()
     return driver
 
 
-def test_straight_at_one_rad_per_second_for_four_seconds_moves_about_020_m(mesh: Mesh):
+def test_straight_at_one_rad_per_second_for_four_seconds_moves_about_020_m(mesh: LocalMesh):
     mesh.start_sim()
     mesh.start("odometry")
     driver = driver_for(mesh, with_odometry=True)
@@ -49,7 +50,7 @@ def test_straight_at_one_rad_per_second_for_four_seconds_moves_about_020_m(mesh:
     assert odom_dx == pytest.approx(truth_dx, abs=ODOM_POSITION_TOL)
 
 
-def test_opposite_wheel_speeds_turn_by_two_w_r_dt_over_l(mesh: Mesh):
+def test_opposite_wheel_speeds_turn_by_two_w_r_dt_over_l(mesh: LocalMesh):
     mesh.start_sim()
     mesh.start("odometry")
     driver = driver_for(mesh, with_odometry=True)
@@ -62,7 +63,7 @@ def test_opposite_wheel_speeds_turn_by_two_w_r_dt_over_l(mesh: Mesh):
     assert odom_turned == pytest.approx(turned, abs=ODOM_HEADING_TOL)
 
 
-def test_odometry_tracks_ground_truth_over_mixed_motion(mesh: Mesh):
+def test_odometry_tracks_ground_truth_over_mixed_motion(mesh: LocalMesh):
     mesh.start_sim()
     mesh.start("odometry")
     driver = driver_for(mesh, with_odometry=True)
@@ -79,7 +80,7 @@ def test_odometry_tracks_ground_truth_over_mixed_motion(mesh: Mesh):
     assert abs(wrap_angle(odom_local[2] - truth_local[2])) < ODOM_HEADING_TOL
 
 
-def test_command_timeout_stops_the_wheels(mesh: Mesh):
+def test_command_timeout_stops_the_wheels(mesh: LocalMesh):
     mesh.start_sim("--command-timeout", "0.5")
     driver = driver_for(mesh)
     driver.command(3.0, 3.0)  # one command, then only acknowledgements
@@ -95,7 +96,7 @@ def test_command_timeout_stops_the_wheels(mesh: Mesh):
     assert 0.05 < travelled < 0.15  # about 0.5 s at 0.15 m/s, then it stopped
 
 
-def test_garbage_on_the_command_key_is_counted_and_the_sim_keeps_running(mesh: Mesh):
+def test_garbage_on_the_command_key_is_counted_and_the_sim_keeps_running(mesh: LocalMesh):
     mesh.start_sim()
     driver = driver_for(mesh)
     session = mesh.bus.session
@@ -111,7 +112,7 @@ def test_garbage_on_the_command_key_is_counted_and_the_sim_keeps_running(mesh: M
     assert stats.received.get(mesh.keys.cmd_wheels, 0) >= 1  # the driver's own commands
 
 
-def test_a_plain_zenoh_client_reads_the_wire_format_without_this_project(mesh: Mesh):
+def test_a_plain_zenoh_client_reads_the_wire_format_without_this_project(mesh: LocalMesh):
     mesh.start_sim()
     mesh.start("odometry")  # the only lockstep participant: the sim runs at its pace
     seen: dict[str, dict] = {}
@@ -134,25 +135,18 @@ def test_a_plain_zenoh_client_reads_the_wire_format_without_this_project(mesh: M
     assert isinstance(joints["stamp_ns"], int)
 
 
-def test_sim_info_describes_the_world(mesh: Mesh):
+def test_sim_info_describes_the_world(mesh: LocalMesh):
     mesh.start_sim()
-    info = wait_for(lambda: _try_info(mesh), timeout=20, what="sim/info")
+    info = mesh.bus.request_when_answering(mesh.keys.sim_info, None, SimInfo, timeout=20)
     assert info.physics_hz == 240 and info.control_hz == 60
     assert len(info.boxes) == 3
     for box in info.boxes:  # every box inside the seed's rectangle x in [-2.9, 0], y in [0, 3.75]
-        assert -2.9 < box.center[0] - box.size[0] / 2 and box.center[0] + box.size[0] / 2 < 0
-        assert 0 < box.center[1] - box.size[1] / 2 and box.center[1] + box.size[1] / 2 < 3.75
+        assert box.center[0] - box.size[0] / 2 > -2.9 and box.center[0] + box.size[0] / 2 < 0
+        assert box.center[1] - box.size[1] / 2 > 0 and box.center[1] + box.size[1] / 2 < 3.75
     assert info.nominal.radius == 0.05 and info.nominal.separation == 0.32
 
 
-def _try_info(mesh: Mesh) -> SimInfo | None:
-    try:
-        return mesh.bus.request(mesh.keys.sim_info, None, SimInfo, timeout=1.0)
-    except Exception:
-        return None
-
-
-def test_sim_and_odometry_stop_cleanly_on_sigterm(mesh: Mesh):
+def test_sim_and_odometry_stop_cleanly_on_sigterm(mesh: LocalMesh):
     sim = mesh.start_sim()
     odometry = mesh.start("odometry")
     wait_for(lambda: "lockstep participant joined: odometry" in sim.output, timeout=20, what="odometry to join")
@@ -162,7 +156,7 @@ def test_sim_and_odometry_stop_cleanly_on_sigterm(mesh: Mesh):
     assert "session closed" in sim.output and "session closed" in odometry.output
 
 
-def test_a_participant_that_stops_answering_stops_the_sim_naming_it(mesh: Mesh):
+def test_a_participant_that_stops_answering_stops_the_sim_naming_it(mesh: LocalMesh):
     sim = mesh.start_sim("--lockstep-timeout", "2")
     LockstepParticipant(mesh.bus, mesh.keys, "sleepy")  # joins, never answers
     assert sim.proc.wait(timeout=30) == 1
@@ -176,7 +170,7 @@ def test_an_invalid_flag_is_one_line_not_a_traceback():
     assert result.stderr.strip() == "wheelmesh sim: error: --control-hz 7 must be positive and divide --physics-hz 240"
 
 
-def test_services_started_before_the_simulator_join_its_lockstep(mesh: Mesh):
+def test_services_started_before_the_simulator_join_its_lockstep(mesh: LocalMesh):
     mesh.start("odometry")
     mesh.start("controller")
     time.sleep(1.5)  # as under docker compose or a launcher: the hub comes up last

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from shared.zenoh_session import DEFAULT_ENDPOINT, ZenohConfigError, build_config
+from shared.mesh.session import DEFAULT_ENDPOINT, ZenohConfigError, build_config
 
 
 def setting(config, key):

@@ -1,0 +1,1 @@
+"""Mesh nodes, one module or package each. A node imports only `shared`, never another node."""

@@ -1,0 +1,142 @@
+"""`wheelmesh markers`: the seed's `mark_position` service, keeping every marker.
+
+`markers/mark` records the odometry and ground-truth poses at the requested sim time
+(default: the latest) with an optional label, appends it to a JSON-lines file, flushes
+and fsyncs before replying, and announces it on `markers/added`. `markers` replies with
+all of them. Restarted, it reloads its file, so nothing is lost.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import msgspec
+
+from shared.contract.keys import Keys
+from shared.contract.messages import GroundTruth, Marker, MarkerList, MarkRequest, Odometry, Pose2D
+from shared.core.history import StampedHistory
+from shared.mesh.bus import BadRequest, Bus, QueryEvent
+from shared.mesh.service import ConfigError, Node, ServiceContext, add_service_arguments
+
+log = logging.getLogger("wheelmesh.markers")
+WAIT_FOR_POSES_S = 2.0  # wall s a mark waits for the poses of its stamp to arrive
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_service_arguments(parser)
+    parser.add_argument("--file", type=Path, default=Path("markers.jsonl"),
+                        help="JSON-lines file the markers are appended to (and reloaded from)")
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        markers = load_markers(args.file)
+    except OSError as exc:
+        raise ConfigError(f"cannot read {args.file}: {exc.strerror}") from exc
+    with ServiceContext(args, "markers") as ctx:
+        MarkerService(ctx.bus, ctx.keys, ctx.stop, args.file, markers).run()
+    return 0
+
+
+def load_markers(path: Path) -> list[Marker]:
+    """Every readable marker in the file; a torn or corrupt line is reported and skipped."""
+    if not path.exists():
+        return []
+    markers = []
+    decoder = msgspec.json.Decoder(Marker)
+    for number, line in enumerate(path.read_bytes().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            markers.append(decoder.decode(line))
+        except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+            log.warning("%s:%d: unreadable marker skipped: %s", path, number, exc)
+    return markers
+
+
+class MarkerService(Node):
+    POLL_S = 0.05  # a pending mark completes within this of its poses arriving
+
+    def __init__(self, bus: Bus, keys: Keys, stop: threading.Event, path: Path, markers: list[Marker]):
+        super().__init__("markers", bus, keys, stop)
+        self.path = path
+        self.markers = markers
+        self.odom: StampedHistory[Pose2D] = StampedHistory()
+        self.truth: StampedHistory[Pose2D] = StampedHistory()
+        self.pending: list[_PendingMark] = []
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.file = path.open("ab")
+        self.added_pub = bus.publisher(keys.marker_added)
+        self.subscribe(keys.odom, Odometry, lambda m: self.odom.add(m.stamp_ns, Pose2D(x=m.x, y=m.y, theta=m.theta)))
+        self.subscribe(keys.ground_truth, GroundTruth,
+                       lambda m: self.truth.add(m.stamp_ns, Pose2D(x=m.x, y=m.y, theta=m.theta)))
+        self.serve(keys.markers_mark, MarkRequest, self._on_mark, deferred=True)
+        self.serve(keys.markers, None, lambda _request: MarkerList(markers=self.markers))
+        self.serve_stats()
+        self.log.info("%d marker(s) loaded from %s", len(markers), path)
+
+    def after_event(self) -> None:
+        self._complete_pending()
+
+    def on_stop(self) -> None:
+        for mark in self.pending:
+            self._record(mark)
+        self.file.close()
+
+    def _on_mark(self, event: QueryEvent) -> None:
+        try:
+            request = event.request()
+        except BadRequest as exc:
+            event.reply_error(str(exc))
+            return
+        stamp = request.stamp_ns
+        if stamp is None:
+            known = [s for s in (self.odom.latest_stamp, self.truth.latest_stamp) if s is not None]
+            if not known:
+                event.reply_error("no pose received yet: is the simulator or the odometry running?")
+                return
+            stamp = max(known)
+        self.pending.append(_PendingMark(event, request.label, stamp, time.monotonic() + WAIT_FOR_POSES_S))
+
+    def _complete_pending(self) -> None:
+        """Record each mark once both poses of its stamp are in, or its wait is over."""
+        still = []
+        now = time.monotonic()
+        for mark in self.pending:
+            complete = mark.stamp_ns in self.odom and mark.stamp_ns in self.truth
+            if complete or now > mark.deadline:
+                if not complete:
+                    self.log.warning("marker at %.3f s: %s pose of that instant missing, using the nearest earlier",
+                                     mark.stamp_ns * 1e-9, "odometry" if mark.stamp_ns not in self.odom else "true")
+                self._record(mark)
+            else:
+                still.append(mark)
+        self.pending = still
+
+    def _record(self, mark: _PendingMark) -> None:
+        stamp = mark.stamp_ns
+        marker = Marker(index=len(self.markers), stamp_ns=stamp, label=mark.label,
+                        odom=self.odom.at_or_before(stamp), truth=self.truth.at_or_before(stamp))
+        self.file.write(msgspec.json.encode(marker) + b"\n")
+        self.file.flush()
+        os.fsync(self.file.fileno())  # on disk before anyone hears of it
+        self.markers.append(marker)
+        self.added_pub.put(marker)
+        mark.event.reply(marker)
+        self.log.info("marker %d at %.3f s %s", marker.index, stamp * 1e-9, mark.label)
+
+
+@dataclass(frozen=True)
+class _PendingMark:
+    """A `markers/mark` query waiting for the poses of its stamp."""
+
+    event: QueryEvent
+    label: str
+    stamp_ns: int
+    deadline: float  # wall clock (time.monotonic())

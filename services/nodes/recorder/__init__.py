@@ -1,0 +1,1 @@
+"""The Rerun recorder node: ingest (service), scene and blueprint, picture."""

@@ -1,0 +1,70 @@
+"""What the recording looks like: colours, the static world, the robots' bodies and the
+default blueprint (one top-down 3D view beside three time-series views)."""
+
+from __future__ import annotations
+
+import rerun as rr
+import rerun.blueprint as rrb
+
+from shared.contract.messages import SimInfo
+
+TIMELINE = "sim_time"
+TRUE_COLOR = (40, 180, 90)  # the truth is green everywhere: recording and picture
+ESTIMATED_COLOR = (240, 140, 20)  # the estimate orange
+MARKER_COLOR = (220, 30, 30)
+COURSE_COLOR = (150, 150, 150)
+BOX_COLOR = (200, 140, 60)
+GROUND_COLOR = (225, 225, 220)
+BODY_SIZE = (0.30, 0.26, 0.08)  # m, drawn around base_link (display only)
+BODY_OFFSET = (-0.06, 0.0, 0.04)
+ROLES = {"true": TRUE_COLOR, "estimated": ESTIMATED_COLOR}
+
+
+def blueprint() -> rrb.Blueprint:
+    history = rrb.VisibleTimeRanges([rrb.VisibleTimeRange(
+        TIMELINE, start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.cursor_relative())])
+    top_down = rrb.Spatial3DView(
+        name="course (top-down)", origin="world",
+        overrides={"world/trajectory/true": history, "world/trajectory/estimated": history},
+        eye_controls=rrb.EyeControls3D(position=(-1.45, 1.875, 9.0), look_target=(-1.45, 1.875, 0.0),
+                                       eye_up=(0.0, 1.0, 0.0)),
+    )
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            top_down,
+            rrb.Vertical(
+                rrb.TimeSeriesView(name="odometry error", origin="plots/error"),
+                rrb.TimeSeriesView(name="wheel speeds", origin="plots/wheels"),
+                rrb.TimeSeriesView(name="controller", origin="plots/controller"),
+            ),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=True,
+    )
+
+
+def log_robots(rec: rr.RecordingStream) -> None:
+    """The true and the estimated robot's bodies, static: their poses move them."""
+    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    half = [s / 2 for s in BODY_SIZE]
+    for role, color in ROLES.items():
+        rec.log(f"world/robot/{role}/body", rr.Boxes3D(centers=[BODY_OFFSET], half_sizes=[half],
+                colors=[color], fill_mode="solid"), static=True)
+        rec.log(f"world/robot/{role}/heading", rr.Arrows3D(origins=[(0, 0, 0.09)], vectors=[(0.25, 0, 0)],
+                colors=[color]), static=True)
+
+
+def log_world(rec: rr.RecordingStream, info: SimInfo) -> None:
+    """The course, the boxes and the ground from the sim's `sim/info`, static."""
+    corners = [(x, y, 0.002) for x, y in info.course]
+    rec.log("world/course", rr.LineStrips3D([corners + corners[:1]], colors=[COURSE_COLOR], radii=[0.01]),
+            static=True)
+    rec.log("world/boxes", rr.Boxes3D(
+        centers=[b.center for b in info.boxes], half_sizes=[[s / 2 for s in b.size] for b in info.boxes],
+        labels=[b.name for b in info.boxes], colors=[BOX_COLOR], fill_mode="solid"), static=True)
+    xs = [x for x, _ in info.course]
+    ys = [y for _, y in info.course]
+    centre = ((min(xs) + max(xs)) / 2, (min(ys) + max(ys)) / 2, -0.001)
+    half = ((max(xs) - min(xs)) / 2 + 1.5, (max(ys) - min(ys)) / 2 + 1.5, 0.001)
+    rec.log("world/ground", rr.Boxes3D(centers=[centre], half_sizes=[half], colors=[GROUND_COLOR],
+            fill_mode="solid"), static=True)

@@ -1,0 +1,249 @@
+"""`wheelmesh recorder`: everything under `wheelmesh/<robot>/` into a Rerun recording.
+
+Open the result with `rerun runs/<timestamp>/mission.rrd`: a top-down view of the course
+with the true (green) and estimated (orange) robots and trajectories, the markers and
+the boxes, beside time series of the odometry error, the wheel speeds (commanded and
+measured) and the controller's state, all on the `sim_time` timeline (scene.py).
+
+Zenoh callbacks only queue the raw sample; the node's thread decodes (counted by the
+bus), buffers rows and sends them to Rerun as columns every half second (never the whole
+path again). SIGINT/SIGTERM flush the last batch and finalise the file, which then
+passes `rerun rrd verify`. A PNG of the two trajectories and the markers is written
+beside the recording for people without the viewer (picture.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgspec
+import numpy as np
+import rerun as rr
+
+from services.nodes.recorder.picture import draw_trajectories
+from services.nodes.recorder.scene import MARKER_COLOR, TIMELINE, TRUE_COLOR, blueprint, log_robots, log_world
+from shared.contract.keys import Keys
+from shared.contract.messages import (
+    ControllerStatus,
+    GroundTruth,
+    JointStates,
+    Marker,
+    Message,
+    Odometry,
+    SimInfo,
+    WheelCommand,
+    yaw_to_quaternion,
+)
+from shared.core.figures import heading_error, position_error
+from shared.core.history import StampedHistory
+from shared.mesh.bus import Bus, RawSample, RequestError
+from shared.mesh.service import Node, ServiceContext, add_service_arguments
+
+FLUSH_EVERY_S = 0.5  # wall time between batches sent to Rerun
+ERROR_HISTORY = 600  # poses kept per stream to pair truth and estimate by stamp
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_service_arguments(parser)
+    parser.add_argument("--save", type=Path, default=Path("mission.rrd"), help="the .rrd file to write")
+    parser.add_argument("--serve", action="store_true",
+                        help="also serve the recording over gRPC for a viewer to connect (`rerun --connect`)")
+    parser.add_argument("--connect-viewer", metavar="URL", nargs="?", const="", default=None,
+                        help="also stream to a running viewer (Rerun's --connect; renamed: --connect is Zenoh's)")
+    parser.add_argument("--no-png", action="store_true", help="do not write the PNG beside the recording")
+
+
+def run(args: argparse.Namespace) -> int:
+    with ServiceContext(args, "recorder") as ctx:
+        recorder = Recorder(ctx.bus, ctx.keys, ctx.stop, args.save, serve=args.serve, viewer_url=args.connect_viewer)
+        recorder.run()
+        if not args.no_png:
+            recorder.write_png(args.save.with_suffix(".png"))
+    return 0
+
+
+@dataclass
+class _Columns:
+    """Rows waiting to be sent for one entity: sim stamps and per-component values."""
+
+    stamps: list[int] = field(default_factory=list)
+    values: dict[str, list] = field(default_factory=dict)
+
+    def add(self, stamp_ns: int, **values) -> None:
+        self.stamps.append(stamp_ns)
+        for name, value in values.items():
+            self.values.setdefault(name, []).append(value)
+
+
+class Recorder(Node):
+    POLL_S = 0.05  # wall s; the flush is checked at least this often
+
+    def __init__(self, bus: Bus, keys: Keys, stop: threading.Event, path: Path, *, serve: bool = False,
+                 viewer_url: str | None = None):
+        super().__init__("recorder", bus, keys, stop)
+        self.path = path
+        self.pending: dict[str, _Columns] = {}
+        self.truth: StampedHistory[tuple[float, float, float]] = StampedHistory(ERROR_HISTORY)
+        self.odom: StampedHistory[tuple[float, float, float]] = StampedHistory(ERROR_HISTORY)
+        self.paths: dict[str, list[tuple[float, float]]] = {"true": [], "estimated": []}
+        self.markers: list[Marker] = []
+        self.last_action = ""
+        self.info: SimInfo | None = None
+        self.next_flush = time.monotonic() + FLUSH_EVERY_S
+
+        def route(message_type: type[Message], handler: Callable[[Any], None]):
+            return msgspec.msgpack.Decoder(message_type), handler
+
+        self.routes = {
+            keys.ground_truth: route(GroundTruth, self._on_truth),
+            keys.odom: route(Odometry, self._on_odom),
+            keys.joint_states: route(JointStates, self._on_joints),
+            keys.cmd_wheels: route(WheelCommand, self._on_command),
+            keys.controller_status: route(ControllerStatus, self._on_status),
+            keys.marker_added: route(Marker, self._on_marker),
+        }
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.rec = rr.RecordingStream("wheelmesh", recording_id=f"{keys.robot}-{int(time.time())}")
+        sinks = [rr.FileSink(str(path))]
+        if serve:
+            sinks.append(rr.GrpcServerSink())
+        if viewer_url is not None:
+            sinks.append(rr.GrpcSink(viewer_url) if viewer_url else rr.GrpcSink())
+        self.rec.set_sinks(*sinks, default_blueprint=blueprint())
+        log_robots(self.rec)
+        self.on(RawSample, self._on_sample)
+        bus.subscribe_raw(keys.everything, self.inbox)
+        self.serve_stats()
+        self.log.info("recording %s into %s", keys.everything, path)
+
+    # -- the loop ----------------------------------------------------------------------------
+
+    def after_event(self) -> None:
+        if self.info is None:
+            self._log_world()
+        if time.monotonic() >= self.next_flush:
+            self._flush()
+            self.next_flush = time.monotonic() + FLUSH_EVERY_S
+
+    def on_stop(self) -> None:
+        self.handle_pending()
+        self._flush()
+        self.rec.flush()
+        self.rec.disconnect()  # closes the file sink: writes the footer
+        self.log.info("received per key: %s", dict(sorted(self.bus.received.items())))
+        if self.bus.malformed:
+            self.log.warning("malformed per key: %s", dict(self.bus.malformed))
+        self.log.info("recording finalised: %s", self.path)
+
+    def _on_sample(self, sample: RawSample) -> None:
+        decoder, handler = self.routes.get(sample.key, (None, None))
+        message = self.bus.decode(sample, decoder)  # counts every key, decodes ours
+        if message is not None:
+            handler(message)
+
+    def _log_world(self) -> None:
+        try:
+            self.info = self.bus.request(self.keys.sim_info, None, SimInfo, timeout=0.5)
+        except RequestError:
+            return
+        log_world(self.rec, self.info)
+
+    # -- per message: buffer rows ---------------------------------------------------------
+
+    def _columns(self, entity: str) -> _Columns:
+        columns = self.pending.get(entity)
+        if columns is None:
+            columns = self.pending[entity] = _Columns()
+        return columns
+
+    def _pose(self, role: str, stamp_ns: int, x: float, y: float, theta: float) -> None:
+        self._columns(f"world/robot/{role}").add(stamp_ns, translation=(x, y, 0.0),
+                                                 quaternion=yaw_to_quaternion(theta))
+        path = self.paths[role]
+        previous = path[-1] if path else (x, y)
+        path.append((x, y))
+        # One short segment per sample: the view's time range draws them all.
+        self._columns(f"world/trajectory/{role}").add(
+            stamp_ns, strips=[(previous[0], previous[1], 0.005), (x, y, 0.005)])
+
+    def _on_truth(self, m: GroundTruth) -> None:
+        self._pose("true", m.stamp_ns, m.x, m.y, m.theta)
+        self.truth.add(m.stamp_ns, (m.x, m.y, m.theta))
+        self._error(m.stamp_ns)
+
+    def _on_odom(self, m: Odometry) -> None:
+        self._pose("estimated", m.stamp_ns, m.x, m.y, m.theta)
+        self.odom.add(m.stamp_ns, (m.x, m.y, m.theta))
+        self._error(m.stamp_ns)
+
+    def _error(self, stamp_ns: int) -> None:
+        """Odometry against truth, once both poses of a stamp are in."""
+        if stamp_ns not in self.truth or stamp_ns not in self.odom:
+            return
+        truth, odom = self.truth[stamp_ns], self.odom[stamp_ns]
+        self._scalar("plots/error/position_m", stamp_ns, position_error(odom, truth))
+        self._scalar("plots/error/heading_rad", stamp_ns, heading_error(odom, truth))
+
+    def _scalar(self, entity: str, stamp_ns: int, value: float) -> None:
+        self._columns(entity).add(stamp_ns, scalars=value)
+
+    def _on_joints(self, m: JointStates) -> None:
+        for name, velocity in zip(m.name, m.velocity, strict=False):
+            side = name.split("_", 1)[0]
+            self._scalar(f"plots/wheels/{side}/measured", m.stamp_ns, velocity)
+
+    def _on_command(self, m: WheelCommand) -> None:
+        self._scalar("plots/wheels/left/commanded", m.stamp_ns, m.left)
+        self._scalar("plots/wheels/right/commanded", m.stamp_ns, m.right)
+
+    def _on_status(self, m: ControllerStatus) -> None:
+        self._scalar("plots/controller/queue_length", m.stamp_ns, m.queue_length)
+        self._scalar("plots/controller/goals_done", m.stamp_ns, m.goals_done)
+        if m.current_action != self.last_action:
+            self.last_action = m.current_action
+            self.rec.set_time(TIMELINE, duration=np.timedelta64(m.stamp_ns, "ns"))
+            self.rec.log("plots/controller/action", rr.TextLog(m.current_action))
+
+    def _on_marker(self, m: Marker) -> None:
+        self.markers.append(m)
+        self.rec.set_time(TIMELINE, duration=np.timedelta64(m.stamp_ns, "ns"))
+        with_odom = [k for k in self.markers if k.odom is not None]
+        self.rec.log("world/markers", rr.Points3D(
+            [(k.odom.x, k.odom.y, 0.02) for k in with_odom], labels=[k.label or str(k.index) for k in with_odom],
+            colors=[MARKER_COLOR], radii=[0.04]))
+        with_truth = [k for k in self.markers if k.truth is not None]
+        self.rec.log("world/markers/true", rr.Points3D(
+            [(k.truth.x, k.truth.y, 0.02) for k in with_truth], colors=[TRUE_COLOR], radii=[0.03]))
+
+    # -- batches ---------------------------------------------------------------------------
+
+    def _flush(self) -> None:
+        for entity, columns in self.pending.items():
+            if not columns.stamps:
+                continue
+            times = [rr.TimeColumn(TIMELINE, duration=np.array(columns.stamps, dtype="timedelta64[ns]"))]
+            values = columns.values
+            if "scalars" in values:
+                data = rr.Scalars.columns(scalars=np.asarray(values["scalars"], dtype=np.float64))
+            elif "strips" in values:
+                data = rr.LineStrips3D.columns(strips=np.asarray(values["strips"], dtype=np.float32))
+            else:
+                data = rr.Transform3D.columns(translation=np.asarray(values["translation"]),
+                                              quaternion=np.asarray(values["quaternion"]))
+            self.rec.send_columns(entity, indexes=times, columns=data)
+            columns.stamps.clear()
+            columns.values.clear()
+
+    def write_png(self, path: Path) -> None:
+        try:
+            draw_trajectories(path, self.paths["true"], self.paths["estimated"], self.markers, self.info)
+            self.log.info("picture written: %s", path)
+        except OSError as exc:
+            self.log.error("could not write %s: %s", path, exc)

@@ -1,0 +1,211 @@
+"""PyBullet physics of the world and the robot; no messaging here.
+
+Repeatable wheel contact: each wheel *collides* as a sphere of the wheel's radius
+(it looks like a cylinder). A sphere touches the ground in exactly one point, in the
+wheel's mid-plane, so the effective track width is the joint separation and the rolling
+radius is the sphere radius, whatever the speed. A cylinder's contact manifold wanders
+across its face and the effective track width then drifts between runs. The caster is
+a frictionless sphere, so it carries load but no traction.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import math
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+
+def _import_pybullet_quietly():
+    """pybullet prints its build time on stderr at import: keep it out of our output."""
+    try:
+        fd = sys.stderr.fileno()
+    except (AttributeError, OSError, ValueError):  # no real stderr (e.g. captured)
+        import pybullet
+        return pybullet
+    sys.stderr.flush()
+    saved = os.dup(fd)
+    try:
+        with open(os.devnull, "wb") as devnull:
+            os.dup2(devnull.fileno(), fd)
+            import pybullet
+            ctypes.CDLL(None).fflush(None)  # the C library buffers it: flush into /dev/null
+    finally:
+        os.dup2(saved, fd)
+        os.close(saved)
+    return pybullet
+
+
+pybullet = _import_pybullet_quietly()
+import pybullet_data  # noqa: E402  (after pybullet, which it belongs to)
+
+from services.nodes.sim.robot import TrueRobot  # noqa: E402
+from shared.contract.course import BOXES  # noqa: E402
+from shared.contract.messages import Box  # noqa: E402
+
+CHASSIS_SIZE = (0.30, 0.26, 0.08)  # m, x y z
+CHASSIS_OFFSET_X = -0.06  # chassis centre behind the axle: the caster carries some load
+CASTER_RADIUS = 0.025
+CASTER_X = -0.18
+SOLVER_ITERATIONS = 100
+
+
+def robot_urdf(robot: TrueRobot) -> str:
+    """URDF of the robot; base_link sits on the wheel axle, mid-way between the wheels."""
+    mean_radius = (robot.radius_left + robot.radius_right) / 2.0
+    cx, cy, cz = CHASSIS_SIZE
+    caster_z = -mean_radius + CASTER_RADIUS
+
+    def wheel(side: str, y: float, radius: float) -> str:
+        z = radius - mean_radius  # each wheel's lowest point on the ground
+        return f"""
+  <link name="{side}_wheel">
+    <inertial><mass value="{robot.wheel_mass}"/>
+      <inertia ixx="{robot.wheel_mass * radius**2 / 4}" iyy="{robot.wheel_mass * radius**2 / 2}"
+               izz="{robot.wheel_mass * radius**2 / 4}" ixy="0" ixz="0" iyz="0"/></inertial>
+    <visual><origin rpy="{math.pi / 2} 0 0"/><geometry><cylinder radius="{radius}" length="0.025"/></geometry>
+      <material name="tyre"><color rgba="0.1 0.1 0.1 1"/></material></visual>
+    <collision><geometry><sphere radius="{radius}"/></geometry></collision>
+  </link>
+  <joint name="{side}_wheel_joint" type="continuous">
+    <parent link="base_link"/><child link="{side}_wheel"/>
+    <origin xyz="0 {y} {z}"/><axis xyz="0 1 0"/>
+  </joint>"""
+
+    left = wheel("left", robot.separation / 2.0, robot.radius_left)
+    right = wheel("right", -robot.separation / 2.0, robot.radius_right)
+    return f"""<?xml version="1.0"?>
+<robot name="diffbot">
+  <link name="base_link">
+    <inertial><origin xyz="{CHASSIS_OFFSET_X} 0 {cz / 2}"/><mass value="{robot.chassis_mass}"/>
+      <inertia ixx="{robot.chassis_mass * (cy**2 + cz**2) / 12}" iyy="{robot.chassis_mass * (cx**2 + cz**2) / 12}"
+               izz="{robot.chassis_mass * (cx**2 + cy**2) / 12}" ixy="0" ixz="0" iyz="0"/></inertial>
+    <visual><origin xyz="{CHASSIS_OFFSET_X} 0 {cz / 2}"/><geometry><box size="{cx} {cy} {cz}"/></geometry>
+      <material name="body"><color rgba="0.2 0.45 0.8 1"/></material></visual>
+    <collision><origin xyz="{CHASSIS_OFFSET_X} 0 {cz / 2}"/>
+      <geometry><box size="{cx} {cy} {cz}"/></geometry></collision>
+  </link>
+  <link name="caster">
+    <inertial><mass value="0.05"/><inertia ixx="1e-5" iyy="1e-5" izz="1e-5" ixy="0" ixz="0" iyz="0"/></inertial>
+    <visual><geometry><sphere radius="{CASTER_RADIUS}"/></geometry></visual>
+    <collision><geometry><sphere radius="{CASTER_RADIUS}"/></geometry></collision>
+  </link>
+  <joint name="caster_joint" type="fixed">
+    <parent link="base_link"/><child link="caster"/><origin xyz="{CASTER_X} 0 {caster_z}"/>
+  </joint>{left}{right}
+</robot>
+"""
+
+
+class Physics:
+    """One PyBullet client with the ground, the boxes and the robot."""
+
+    def __init__(self, robot: TrueRobot, *, physics_hz: float, gui: bool = False):
+        robot.validate()
+        self.robot = robot
+        self.dt = 1.0 / physics_hz
+        self.client = pybullet.connect(pybullet.GUI if gui else pybullet.DIRECT)
+        self._p = _Bound(self.client)
+        self._p.setAdditionalSearchPath(pybullet_data.getDataPath())
+        self._p.setPhysicsEngineParameter(
+            fixedTimeStep=self.dt,
+            numSolverIterations=SOLVER_ITERATIONS,
+            deterministicOverlappingPairs=1,
+        )
+        self._p.setGravity(0, 0, -9.81)
+        self.plane = self._p.loadURDF("plane.urdf")
+        for box in BOXES:
+            self._add_box(box)
+        self._mean_radius = (robot.radius_left + robot.radius_right) / 2.0
+        with tempfile.TemporaryDirectory() as tmp:
+            urdf = Path(tmp) / "diffbot.urdf"
+            urdf.write_text(robot_urdf(robot))
+            self.body = self._p.loadURDF(str(urdf), basePosition=(0, 0, self._mean_radius))
+        joint_index = {
+            self._p.getJointInfo(self.body, i)[1].decode(): i for i in range(self._p.getNumJoints(self.body))
+        }
+        self.wheels = [joint_index[name] for name in robot.joints]
+        # PyBullet reports the base's centre of mass; base_link is offset from it.
+        inertial_pos, inertial_orn = self._p.getDynamicsInfo(self.body, -1)[3:5]
+        self._com_to_link = self._p.invertTransform(inertial_pos, inertial_orn)
+        caster = joint_index["caster_joint"]
+        for wheel in self.wheels:
+            self._p.changeDynamics(
+                self.body, wheel, lateralFriction=robot.wheel_friction,
+                spinningFriction=0.0, rollingFriction=0.0, linearDamping=0.0, angularDamping=0.0,
+            )
+        self._p.changeDynamics(self.body, caster, lateralFriction=0.0, spinningFriction=0.0, rollingFriction=0.0)
+        self._p.changeDynamics(self.body, -1, linearDamping=0.0, angularDamping=0.0)
+        self.set_wheel_rates(0.0, 0.0)
+        self.settle()
+
+    def _add_box(self, box: Box) -> None:
+        half = [s / 2.0 for s in box.size]
+        shape = self._p.createCollisionShape(pybullet.GEOM_BOX, halfExtents=half)
+        visual = self._p.createVisualShape(pybullet.GEOM_BOX, halfExtents=half, rgbaColor=(0.8, 0.55, 0.25, 1))
+        self._p.createMultiBody(0, shape, visual, basePosition=box.center)
+
+    def settle(self, steps: int = 120) -> None:
+        """Let the robot come to rest on its wheels and caster before time starts."""
+        for _ in range(steps):
+            self._p.stepSimulation()
+
+    def set_wheel_rates(self, left: float, right: float) -> None:
+        """Velocity-controlled wheel motors, torque-limited (rad/s)."""
+        self._p.setJointMotorControlArray(
+            self.body, self.wheels, pybullet.VELOCITY_CONTROL,
+            targetVelocities=[left, right],
+            forces=[self.robot.wheel_torque_limit] * 2,
+        )
+
+    def step(self, steps: int) -> None:
+        for _ in range(steps):
+            self._p.stepSimulation()
+
+    def wheel_states(self) -> tuple[list[float], list[float]]:
+        """(positions rad, velocities rad/s) of (left, right)."""
+        states = self._p.getJointStates(self.body, self.wheels)
+        return [s[0] for s in states], [s[1] for s in states]
+
+    def pose(self) -> tuple[float, float, float, float, float]:
+        """(x, y, yaw, forward speed, yaw rate) of base_link in the world."""
+        com_pos, com_orn = self._p.getBasePositionAndOrientation(self.body)
+        (x, y, _z), quat = self._p.multiplyTransforms(com_pos, com_orn, *self._com_to_link)
+        yaw = self._p.getEulerFromQuaternion(quat)[2]
+        (vx, vy, _vz), (_wx, _wy, wz) = self._p.getBaseVelocity(self.body)
+        return x, y, yaw, vx * math.cos(yaw) + vy * math.sin(yaw), wz
+
+    def place(self, x: float, y: float, theta: float) -> None:
+        """Teleport the robot, at rest; wheel encoder angles keep their values."""
+        quat = self._p.getQuaternionFromEuler((0, 0, theta))
+        link_to_com = self._p.invertTransform(*self._com_to_link)
+        com_pos, com_orn = self._p.multiplyTransforms((x, y, self._mean_radius), quat, *link_to_com)
+        self._p.resetBasePositionAndOrientation(self.body, com_pos, com_orn)
+        self._p.resetBaseVelocity(self.body, (0, 0, 0), (0, 0, 0))
+        positions, _ = self.wheel_states()
+        for wheel, angle in zip(self.wheels, positions, strict=True):
+            self._p.resetJointState(self.body, wheel, angle, 0.0)
+        self.set_wheel_rates(0.0, 0.0)
+        self.settle()
+
+    def close(self) -> None:
+        if pybullet.isConnected(self.client):
+            pybullet.disconnect(self.client)
+
+
+class _Bound:
+    """pybullet's module functions bound to one physics client id."""
+
+    def __init__(self, client: int):
+        self._client = client
+
+    def __getattr__(self, name: str):
+        function = getattr(pybullet, name)
+
+        def call(*args, **kwargs):
+            return function(*args, physicsClientId=self._client, **kwargs)
+
+        setattr(self, name, call)  # bind once: stepSimulation is on the hot path
+        return call

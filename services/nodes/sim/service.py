@@ -1,0 +1,303 @@
+"""`wheelmesh sim`: the PyBullet simulator as a Zenoh service. It owns time.
+
+Every control period (whole physics steps) it publishes `clock`, `joint_states` and
+`ground_truth` stamped with sim time, then waits according to its pacing, applies the
+latest `cmd/wheels` and steps the physics. Pacing:
+- real time times a factor (`--realtime-factor 1`, `5`, ...; 0 = as fast as possible);
+- lockstep (`--lockstep`): the next tick starts only when every live participant has
+  acknowledged the current one (the barrier: shared/core/barrier.py); a real-time factor
+  then caps the pace (`--lockstep --realtime-factor 0` runs as fast as the slowest
+  participant).
+All PyBullet calls and all query answers happen on this one thread.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from services.nodes.sim.physics import Physics
+from services.nodes.sim.robot import TrueRobot
+from shared.contract.course import BOXES, COURSE_CORNERS
+from shared.contract.keys import Keys
+from shared.contract.messages import (
+    Clock,
+    GroundTruth,
+    JointStates,
+    NominalRobot,
+    ResetReply,
+    ResetRequest,
+    SimInfo,
+    TickAck,
+    WheelCommand,
+)
+from shared.contract.params import NOMINAL_RADIUS, NOMINAL_SEPARATION
+from shared.core.barrier import LockstepBarrier
+from shared.core.kinematics import wrap_angle
+from shared.mesh.bus import BadRequest, Bus
+from shared.mesh.service import ConfigError, Node, ServiceContext, add_service_arguments
+
+REPEAT_TICK_AFTER_S = 1.0  # wall s a lockstep tick waits before it is published again
+
+
+class LockstepStalled(RuntimeError):
+    """A participant stopped answering ticks."""
+
+
+@dataclass(frozen=True)
+class Pacing:
+    physics_hz: float = 240.0
+    control_hz: float = 60.0
+    realtime_factor: float = 1.0  # 0 = as fast as possible; an upper bound in lockstep
+    lockstep: bool = False
+    lockstep_timeout_s: float = 10.0  # wall s
+    command_timeout_s: float = 0.5  # sim s; 0 disables
+
+    @property
+    def steps_per_tick(self) -> int:
+        return round(self.physics_hz / self.control_hz)
+
+    def stamp_ns(self, steps: int) -> int:
+        """Sim time after `steps` physics steps. From the integer step count, so sim time
+        never accumulates rounding error."""
+        return steps * 1_000_000_000 // round(self.physics_hz)
+
+    def validate(self) -> None:
+        steps = self.physics_hz / self.control_hz if self.control_hz > 0 else 0
+        if self.physics_hz <= 0 or self.control_hz <= 0 or abs(steps - round(steps)) > 1e-9:
+            raise ConfigError(
+                f"--control-hz {self.control_hz:g} must be positive and divide --physics-hz {self.physics_hz:g}")
+        if self.realtime_factor < 0:
+            raise ConfigError("--realtime-factor must be >= 0 (0 = as fast as possible)")
+        if self.command_timeout_s < 0 or self.lockstep_timeout_s <= 0:
+            raise ConfigError("--command-timeout must be >= 0 and --lockstep-timeout > 0")
+
+    def describe(self) -> str:
+        pace = f"real time x{self.realtime_factor:g}" if self.realtime_factor > 0 else "as fast as possible"
+        if self.lockstep:
+            return f"lockstep, at most {pace}" if self.realtime_factor > 0 else "lockstep"
+        return pace
+
+
+@dataclass(frozen=True)
+class ParticipantChange:
+    """A lockstep participant's liveliness token appeared or vanished."""
+
+    name: str
+    alive: bool
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_service_arguments(parser)
+    defaults = Pacing()
+    sim = parser.add_argument_group("simulation")
+    sim.add_argument("--gui", action="store_true", help="open PyBullet's window (default: headless DIRECT)")
+    sim.add_argument("--physics-hz", type=float, default=defaults.physics_hz, help="physics step rate, Hz of sim time")
+    sim.add_argument("--control-hz", type=float, default=defaults.control_hz,
+                     help="publish/command rate, Hz of sim time; must divide --physics-hz")
+    sim.add_argument("--realtime-factor", type=float, default=defaults.realtime_factor,
+                     help="sim seconds per wall second, an upper bound in lockstep; 0 = as fast as possible")
+    sim.add_argument("--lockstep", action="store_true",
+                     help="advance only when every lockstep participant has answered the tick")
+    sim.add_argument("--lockstep-timeout", type=float, default=defaults.lockstep_timeout_s,
+                     help="wall seconds to wait for a participant before failing")
+    sim.add_argument("--command-timeout", type=float, default=defaults.command_timeout_s,
+                     help="stop the wheels after this many sim seconds without a command; 0 disables")
+    truth = parser.add_argument_group("the robot's true geometry (never read by the estimators)")
+    truth.add_argument("--true-radius-left", type=float, default=NOMINAL_RADIUS, help="m")
+    truth.add_argument("--true-radius-right", type=float, default=NOMINAL_RADIUS, help="m")
+    truth.add_argument("--true-separation", type=float, default=NOMINAL_SEPARATION, help="m")
+    truth.add_argument("--wheel-torque-limit", type=float, default=TrueRobot.wheel_torque_limit, help="N m")
+
+
+def run(args: argparse.Namespace) -> int:
+    pacing = Pacing(physics_hz=args.physics_hz, control_hz=args.control_hz, realtime_factor=args.realtime_factor,
+                    lockstep=args.lockstep, lockstep_timeout_s=args.lockstep_timeout,
+                    command_timeout_s=args.command_timeout)
+    pacing.validate()
+    robot = TrueRobot(radius_left=args.true_radius_left, radius_right=args.true_radius_right,
+                      separation=args.true_separation, wheel_torque_limit=args.wheel_torque_limit)
+    try:
+        robot.validate()
+    except ValueError as exc:
+        raise ConfigError(f"true robot: {exc}") from exc
+    with ServiceContext(args, "sim", hub=True) as ctx:
+        simulator = Simulator(ctx.bus, ctx.keys, ctx.stop, pacing,
+                              lambda: Physics(robot, physics_hz=pacing.physics_hz, gui=args.gui))
+        try:
+            simulator.run()
+        except LockstepStalled as exc:
+            simulator.log.error("%s", exc)
+            return 1
+        finally:
+            simulator.physics.close()
+    return 0
+
+
+class Simulator(Node):
+    def __init__(self, bus: Bus, keys: Keys, stop: threading.Event, pacing: Pacing,
+                 new_physics: Callable[[], Physics]):
+        super().__init__("sim", bus, keys, stop)
+        self.pacing = pacing
+        self.new_physics = new_physics
+        self.physics = new_physics()
+        self.joint_names = list(self.physics.robot.joints)
+        self.command_timeout_ns = int(pacing.command_timeout_s * 1e9)
+
+        self.tick = 0
+        self.steps = 0
+        self.command = WheelCommand(left=0.0, right=0.0)
+        self.command_received_ns: int | None = None
+        self.command_stamp_ns = -1  # the newest stamp a received command carried
+        self.barrier = LockstepBarrier()
+
+        self.clock_pub = bus.publisher(keys.clock)
+        self.joint_pub = bus.publisher(keys.joint_states)
+        self.truth_pub = bus.publisher(keys.ground_truth)
+        self.subscribe(keys.cmd_wheels, WheelCommand, self._on_command)
+        self.subscribe(keys.lockstep_acks, TickAck, self._on_ack)
+        self.on(ParticipantChange, self._on_participant)
+        self.serve(keys.sim_info, None, self._info)
+        self.serve(keys.sim_reset, ResetRequest, self._reset)
+        self.serve_stats()
+        bus.watch_tokens(keys.lockstep_participants, lambda key, alive: self.inbox.put(
+            ParticipantChange(key.rsplit("/", 1)[-1], alive)))
+
+    # -- time --------------------------------------------------------------------------
+
+    @property
+    def stamp_ns(self) -> int:
+        return self.pacing.stamp_ns(self.steps)
+
+    def run(self) -> None:
+        p = self.pacing
+        self.log.info("running: %g Hz physics, %g Hz control, %s", p.physics_hz, p.control_hz, p.describe())
+        wall_start = time.monotonic()
+        self.publish_state()
+        while not self.stop.is_set():
+            if p.lockstep:
+                self._wait_for_participants()
+            if p.realtime_factor > 0:  # in lockstep: an upper bound on the pace
+                self.handle_until(wall_start + self.stamp_ns * 1e-9 / p.realtime_factor)
+            elif not p.lockstep:
+                self.handle_pending()
+            if self.stop.is_set():
+                break
+            self.advance()
+        self.log.info("stopped at tick %d, sim time %.3f s", self.tick, self.stamp_ns * 1e-9)
+
+    def advance(self) -> None:
+        """One control period: apply the command, step the physics, publish the new state."""
+        self._apply_command()
+        self.physics.step(self.pacing.steps_per_tick)
+        self.steps += self.pacing.steps_per_tick
+        self.tick += 1
+        self.publish_state()
+
+    def _wait_for_participants(self) -> None:
+        self.handle_pending()
+        stamp = self.stamp_ns
+        deadline = time.monotonic() + self.pacing.lockstep_timeout_s
+        repeat_at = time.monotonic() + REPEAT_TICK_AFTER_S
+        announced_empty = False
+        while not self.stop.is_set():
+            if self.barrier.empty:
+                # Nobody to wait for: hold time still until a participant joins.
+                if not announced_empty:
+                    self.log.info("lockstep: waiting for participants at tick %d", self.tick)
+                    announced_empty = True
+                deadline = time.monotonic() + self.pacing.lockstep_timeout_s
+            else:
+                late = self.barrier.waiting_for(stamp, self.command_stamp_ns)
+                if not late:
+                    return
+                if time.monotonic() > repeat_at:
+                    # A state published in the moment a link came up can be missed;
+                    # receivers treat a repeated stamp as no motion.
+                    self.log.info("lockstep: repeating tick %d for %s", self.tick, ", ".join(late))
+                    self.publish_state()
+                    repeat_at = time.monotonic() + REPEAT_TICK_AFTER_S
+                if time.monotonic() > deadline:
+                    raise LockstepStalled(
+                        f"lockstep: participant(s) {', '.join(late)} did not answer tick "
+                        f"{self.tick} (sim time {stamp * 1e-9:.3f} s) within {self.pacing.lockstep_timeout_s:g} s"
+                    )
+            self.handle_next(0.05)
+
+    # -- inputs ------------------------------------------------------------------------
+
+    def _on_command(self, command: WheelCommand) -> None:
+        # A late command for an older tick must not win; unstamped (0) ones always do.
+        if command.stamp_ns >= self.command_stamp_ns or command.stamp_ns == 0:
+            self.command = command
+            self.command_stamp_ns = max(self.command_stamp_ns, command.stamp_ns)
+            self.command_received_ns = self.stamp_ns
+
+    def _on_ack(self, ack: TickAck) -> None:
+        self.barrier.ack(ack.participant, ack.stamp_ns, commanded=ack.commanded)
+
+    def _on_participant(self, change: ParticipantChange) -> None:
+        if change.alive and self.barrier.join(change.name):
+            self.log.info("lockstep participant joined: %s", change.name)
+            # It may have missed the current tick: publish it again (receivers treat a
+            # repeated stamp as no motion).
+            self.publish_state()
+        elif not change.alive and self.barrier.leave(change.name):
+            self.log.info("lockstep participant left: %s", change.name)
+
+    def _apply_command(self) -> None:
+        command = self.command
+        timed_out = self.command_timeout_ns and (
+            self.command_received_ns is None or self.stamp_ns - self.command_received_ns > self.command_timeout_ns)
+        if timed_out and (command.left != 0.0 or command.right != 0.0):
+            self.log.warning("no wheel command for %.2f s of sim time: stopping the wheels",
+                             self.command_timeout_ns * 1e-9)
+            self.command = command = WheelCommand(left=0.0, right=0.0)
+        self.physics.set_wheel_rates(command.left, command.right)
+
+    # -- outputs -----------------------------------------------------------------------
+
+    def publish_state(self) -> None:
+        stamp = self.stamp_ns
+        positions, velocities = self.physics.wheel_states()
+        x, y, theta, v, omega = self.physics.pose()
+        self.joint_pub.put(JointStates(stamp_ns=stamp, name=self.joint_names, position=positions, velocity=velocities))
+        self.truth_pub.put(GroundTruth(stamp_ns=stamp, x=x, y=y, theta=wrap_angle(theta), v=v, omega=omega))
+        # Receivers match these by stamp: Zenoh does not keep order across keys.
+        self.clock_pub.put(Clock(stamp_ns=stamp, tick=self.tick))
+
+    # -- queries -----------------------------------------------------------------------
+
+    def _info(self, _request: None) -> SimInfo:
+        p = self.pacing
+        return SimInfo(
+            robot=self.keys.robot,
+            physics_hz=p.physics_hz,
+            control_hz=p.control_hz,
+            pacing=p.describe(),
+            realtime_factor=p.realtime_factor,
+            command_timeout_s=self.command_timeout_ns * 1e-9,
+            nominal=NominalRobot(radius=NOMINAL_RADIUS, separation=NOMINAL_SEPARATION),
+            boxes=BOXES,
+            course=COURSE_CORNERS,
+            joints=self.joint_names,
+        )
+
+    def _reset(self, request: ResetRequest) -> ResetReply:
+        if not all(math.isfinite(value) for value in (request.x, request.y, request.theta)):
+            raise BadRequest(f"reset pose must be finite, got ({request.x}, {request.y}, {request.theta})")
+        if request.fresh_physics:
+            # A new PyBullet world: no solver warm start or contact cache carries over,
+            # so what follows is the same whatever ran before (deterministic missions).
+            # Its encoders restart at zero, bit for bit: reset the odometry with it.
+            self.physics.close()
+            self.physics = self.new_physics()
+        self.physics.place(request.x, request.y, request.theta)
+        self.command = WheelCommand(left=0.0, right=0.0)
+        self.log.info("robot placed at (%.3f, %.3f, %.3f)", request.x, request.y, request.theta)
+        x, y, theta, _v, _omega = self.physics.pose()
+        return ResetReply(stamp_ns=self.stamp_ns, x=x, y=y, theta=theta)

@@ -1,0 +1,181 @@
+"""The seed's Part 4 as a mesh client: the laps around the boxes behind `wheelmesh mission
+boxes`, `demo` and `bench`.
+
+Resets the robot and the odometry to the origin, marks the start, sends four goals per
+lap (turn left, then drive 3.75 m, 2.9 m, 3.75 m, 2.9 m), shows progress, waits until the
+controller is idle, marks the end, and sums the mission up (shared/contract/summary.py)
+from the markers the controller recorded after each drive; `print_report` prints the
+seed's Table 3 (initial and final pose, true and odometry) and the per-lap figures.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import sys
+import threading
+import time
+
+from shared.contract.course import LAP_LEGS, lap_goals
+from shared.contract.keys import Keys
+from shared.contract.messages import (
+    ControllerStatus,
+    GoalsReply,
+    GoalsRequest,
+    Marker,
+    MarkerList,
+    MarkRequest,
+    Odometry,
+    Pose2D,
+    ResetReply,
+    ResetRequest,
+)
+from shared.contract.summary import Instant, MissionSummary, summarise
+from shared.mesh.bus import Bus
+from shared.mesh.lockstep import LockstepHold
+
+SETTLE_S = 0.5  # sim s after the last goal before the final pose is taken
+START_LABEL, END_LABEL = "mission start", "mission end"
+SEED_TABLE3 = {"true": Pose2D(x=-0.44, y=-0.29, theta=-0.31), "odom": Pose2D(x=-3.22, y=0.33, theta=1.43)}
+
+
+class _Stopped(Exception):
+    """`stop` was set while the mission waited for a service."""
+
+
+class BoxesMission:
+    def __init__(self, bus: Bus, keys: Keys, *, stop: threading.Event | None = None,
+                 progress=lambda line: print(line, file=sys.stderr, flush=True)):
+        self.bus = bus
+        self.keys = keys
+        self.stop = stop or threading.Event()
+        self.progress = progress
+        # Only the (sparse) controller status: the poses of the instants that matter come
+        # from markers, so the mission adds no per-tick load to the mesh.
+        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.status: ControllerStatus | None = None
+        bus.subscribe_to(keys.controller_status, ControllerStatus, self.inbox)
+
+    def _take_status(self, timeout: float = 0.05) -> None:
+        """Keep the newest controller status that arrives within `timeout`."""
+        try:
+            event = self.inbox.get(timeout=timeout)
+        except queue.Empty:
+            return
+        while True:
+            if self.status is None or event.stamp_ns >= self.status.stamp_ns:
+                self.status = event
+            try:
+                event = self.inbox.get_nowait()
+            except queue.Empty:
+                return
+
+    def _wait(self, condition, what: str, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while not condition():
+            if self.stop.is_set():
+                return False
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"mission: timed out after {timeout:g} s waiting for {what}")
+            self._take_status()
+        return True
+
+    def _instant_at(self, stamp_ns: int, label: str, timeout: float) -> Instant | None:
+        """A marker (true and odometry pose) of the tick at `stamp_ns`, once it has passed."""
+        if not self._wait(lambda: self.status.stamp_ns >= stamp_ns, f"sim time {stamp_ns * 1e-9:.3f} s", timeout):
+            return None
+        marker = self.bus.request(self.keys.markers_mark, MarkRequest(stamp_ns=stamp_ns, label=label),
+                                  Marker, timeout=10.0)
+        if marker.odom is None or marker.truth is None:
+            raise RuntimeError(f"the marker recorder has no {'odometry' if marker.odom is None else 'true'} pose")
+        return Instant(stamp_ns=marker.stamp_ns, true=marker.truth, odom=marker.odom)
+
+    def _request(self, key: str, request, reply_type, ready_timeout: float):
+        """A request that waits for its service to come up (as under docker compose)."""
+        reply = self.bus.request_when_answering(key, request, reply_type, timeout=ready_timeout, stop=self.stop)
+        if reply is None:
+            raise _Stopped
+        return reply
+
+    def run(self, laps: int, *, timeout: float = 3600.0, ready_timeout: float = 60.0) -> MissionSummary | None:
+        """The mission's figures; None if `stop` was set first."""
+        try:
+            return self._run(laps, timeout, ready_timeout)
+        except _Stopped:
+            return None
+
+    def _run(self, laps: int, timeout: float, ready_timeout: float) -> MissionSummary | None:
+        if not self._wait(lambda: self.status is not None, "the controller's status", ready_timeout):
+            return None
+        if self.status.current_action != "idle":
+            raise RuntimeError("the controller is busy with other goals; wait for it or restart it")
+        markers_before = len(self._request(self.keys.markers, None, MarkerList, ready_timeout).markers)
+        goals = lap_goals(laps)
+        # Hold a lockstep sim at one tick while the world, the odometry and the goals are
+        # set: the run then starts at the same instant whatever the requests' timing.
+        with LockstepHold(self.bus, self.keys, "mission") as now_ns:
+            self._request(self.keys.sim_reset, ResetRequest(fresh_physics=True), ResetReply, ready_timeout)
+            self._request(self.keys.odom_reset, ResetRequest(), Odometry, ready_timeout)
+            # Start once the odometry's reset has taken effect and the robot has settled.
+            start_ns = now_ns + int(SETTLE_S * 1e9)
+            reply = self.bus.request(self.keys.controller_goals, GoalsRequest(goals=goals, start_stamp_ns=start_ns),
+                                     GoalsReply, timeout=10.0)
+        target_total = reply.goals_total
+        initial = self._instant_at(start_ns, START_LABEL, 60.0)
+        if initial is None:
+            return None
+        wall_start, sim_start = time.monotonic(), initial.stamp_ns
+        last_report = wall_start
+
+        def done() -> bool:
+            nonlocal last_report
+            s = self.status
+            if time.monotonic() - last_report > 1.0:
+                last_report = time.monotonic()
+                self._report_progress(s, target_total - len(goals), len(goals), wall_start, sim_start)
+            return s.goals_done >= target_total and s.current_action == "idle"
+
+        if not self._wait(done, f"{len(goals)} goals", timeout):
+            return None
+        final = self._instant_at(self.status.stamp_ns + int(SETTLE_S * 1e9), END_LABEL, 60.0)
+        if final is None:
+            return None
+        wall = time.monotonic() - wall_start
+        recorded = self.bus.request(self.keys.markers, None, MarkerList, timeout=5.0).markers[markers_before:]
+        markers = [m for m in recorded if m.label not in (START_LABEL, END_LABEL)]
+        return summarise(laps, initial, final, markers, self.status.mode, wall)
+
+    def _report_progress(self, status: ControllerStatus, first_goal: int, goals: int,
+                         wall_start: float, sim_start: int) -> None:
+        done = status.goals_done - first_goal
+        sim = (status.stamp_ns - sim_start) * 1e-9
+        wall = time.monotonic() - wall_start
+        lap = min(done // len(LAP_LEGS) + 1, goals // len(LAP_LEGS))
+        self.progress(f"lap {lap}/{goals // len(LAP_LEGS)}  goals {done}/{goals}  "
+                      f"sim {sim:7.1f} s  wall {wall:6.1f} s  x{sim / wall if wall > 0 else 0:5.1f} real time  "
+                      f"{status.current_action}")
+
+
+def print_report(summary: MissionSummary) -> None:
+    c = summary.closure
+    print(f"\nTable 3 - start and end poses after {summary.laps_requested} laps ({summary.mode})")
+    print(f"{'pose':<9}{'x_real':>9}{'y_real':>9}{'th_real':>9}{'x_odom':>9}{'y_odom':>9}{'th_odom':>9}")
+    for name, row in (("initial", summary.initial), ("final", summary.final)):
+        t, o = row.true, row.odom
+        print(f"{name:<9}{t.x:>9.3f}{t.y:>9.3f}{t.theta:>9.3f}{o.x:>9.3f}{o.y:>9.3f}{o.theta:>9.3f}")
+    s = SEED_TABLE3
+    print(f"{'seed':<9}{s['true'].x:>9.2f}{s['true'].y:>9.2f}{s['true'].theta:>9.2f}"
+          f"{s['odom'].x:>9.2f}{s['odom'].y:>9.2f}{s['odom'].theta:>9.2f}")
+    if summary.laps:
+        print(f"\n{'lap':>4}{'sim s':>9}{'odom-true m':>13}{'odom-true rad':>15}{'true-start m':>14}")
+        for lap in summary.laps:
+            print(f"{lap.lap:>4}{lap.sim_time_s:>9.1f}{lap.odom_error_m:>13.4f}"
+                  f"{lap.odom_heading_error_rad:>15.4f}{lap.true_distance_from_start_m:>14.4f}")
+    print(f"\nthe robot ended {c.true_distance_from_start_m:.4f} m and "
+          f"{math.degrees(c.true_heading_from_start_rad):.2f} deg from its start "
+          f"({c.true_distance_from_start_percent_of_path:.2f} % of {c.path_length_m:.1f} m; seed: 0.53 m)")
+    print(f"odometry ended {c.odom_error_m:.4f} m and {math.degrees(c.odom_heading_error_rad):.2f} deg "
+          f"from the truth ({c.odom_error_percent_of_path:.2f} % of the path; seed: 2.85 m, 99.7 deg)")
+    rtf = summary.realtime_factor
+    print(f"{summary.sim_time_s:.1f} s of sim time in {summary.wall_time_s:.1f} s of wall time"
+          f" (x{rtf:.1f} real time); {summary.markers} markers")

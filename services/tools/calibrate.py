@@ -1,0 +1,33 @@
+"""`wheelmesh calibrate`: drive a simulator of its own, print the seed's Tables 1 and 2,
+least squares, UMBmark and a held-out comparison, and write `calibration.toml`
+(the procedure: services/tools/calibration.py)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from services.tools.calibration import calibrate
+from shared.mesh.service import ConfigError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--runs", type=int, default=10, help="straight runs and spins for the seed's method")
+    parser.add_argument("--segments", type=int, default=40, help="mixed-motion segments for least squares")
+    parser.add_argument("--umbmark-runs", type=int, default=5, help="squares each way for UMBmark")
+    parser.add_argument("--side", type=float, default=2.0, help="UMBmark square side, m")
+    parser.add_argument("--output", type=Path, default=Path("calibration.toml"), help="the parameter file to write")
+    parser.add_argument("--endpoint", default=None, help="where the calibration's own simulator listens "
+                                                         "(default: a free loopback port)")
+    parser.add_argument("--sim-arg", action="append", default=[], metavar="ARG",
+                        help="extra argument for its `wheelmesh sim`, e.g. --sim-arg=--true-separation=0.33")
+    parser.add_argument("--seed", type=int, default=1, help="random seed of the mixed-motion segments")
+    parser.add_argument("--log-dir", type=Path, default=Path("runs/calibration"), help="where the sim logs")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.runs < 3 or args.segments < 3 or args.umbmark_runs < 1 or not 0.5 <= args.side <= 5:
+        raise ConfigError("need --runs >= 3, --segments >= 3, --umbmark-runs >= 1, 0.5 <= --side <= 5")
+    calibrate(args.output, sim_args=args.sim_arg, log_dir=args.log_dir, endpoint=args.endpoint, runs=args.runs,
+              segments=args.segments, umbmark_runs=args.umbmark_runs, side=args.side, seed=args.seed)
+    return 0

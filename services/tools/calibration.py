@@ -1,0 +1,256 @@
+"""The calibration procedure behind `wheelmesh calibrate` (and `demo --calibrate`):
+recover the robot's effective geometry by driving it.
+
+It starts its own simulator in lockstep (with `--sim-arg=--true-separation=0.33` and the
+like, a robot that is not the nominal one), joins it as the lockstep participant that
+commands the wheels, and never reads the simulator's true parameters: only wheel encoders
+and ground truth. Then:
+1. the seed's method: N straight runs and N spins at 1 rad/s for 4 s (Tables 1 and 2),
+   medians and MAD, r and l; k_f from a move to (1, 0) and k_r from a rotation of pi;
+2. least squares on the ticks of mixed-motion segments: r_L, r_R, b with standard errors;
+3. UMBmark: n clockwise and n counter-clockwise squares driven on odometry, before and
+   after its correction;
+4. a report: each method's parameters and the odometry error it gives on a held-out
+   path none was fitted on (one lap of the seed's rectangle);
+and writes `calibration.toml` (least squares geometry, gains measured with it).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import random
+import sys
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+
+import msgspec
+
+from shared.contract.course import LAP_LEGS
+from shared.contract.keys import Keys
+from shared.contract.messages import Goal, ResetReply, ResetRequest, SimInfo
+from shared.contract.params import RobotParams, dump_params
+from shared.core.calibration import Observations, replayed_odometry_error, seed_estimate, umbmark
+from shared.core.goal_executor import CLOSED_LOOP, GoalExecutor
+from shared.core.inverse_kinematics import DRIVE_WHEEL_SPEED, ROTATE_WHEEL_SPEED
+from shared.core.kinematics import ArcOdometry, wrap_angle
+from shared.mesh.bus import Bus
+from shared.mesh.session import build_config, free_port, open_session
+from shared.mesh.supervision import ServiceProcess
+from shared.mesh.wheel_driver import LockstepWheelDriver, Snapshot
+
+log = logging.getLogger("wheelmesh.calibrate")
+SEED_RATE, SEED_DURATION = 1.0, 4.0  # rad/s, s: the seed's experiment
+SIM_START_TIMEOUT_S = 30.0
+
+
+def calibrate(output: Path, *, sim_args: list[str], log_dir: Path, endpoint: str | None = None, runs: int = 10,
+              segments: int = 40, umbmark_runs: int = 5, side: float = 2.0, seed: int = 1) -> Report:
+    """The whole procedure against a simulator of its own; prints the report, writes `output`."""
+    endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
+    sim = ServiceProcess("sim", ["sim", "--listen", endpoint, "--lockstep", "--realtime-factor", "0", *sim_args],
+                         log_dir / "calibration-sim.log")
+    bus = Bus(open_session(build_config(connect=[endpoint])))
+    try:
+        session = Calibration(bus, Keys(), progress=lambda line: print(line, file=sys.stderr, flush=True))
+        report = session.run(runs, segments, umbmark_runs, side, random.Random(seed))
+    finally:
+        bus.close()
+        sim.stop()
+    output.parent.mkdir(parents=True, exist_ok=True)
+    output.write_bytes(dump_params(report.params))
+    print_report(report)
+    print(f"\nwrote {output}: use it with --params {output}")
+    return report
+
+
+@dataclass
+class Report:
+    dx: list[float]
+    dtheta: list[float]
+    seed: object
+    seed_params: RobotParams
+    least_squares: object
+    umbmark_before: object
+    umbmark_after: object
+    umbmark_params: RobotParams
+    params: RobotParams
+    held_out: dict[str, tuple[float, float]]  # method -> (end position error m, heading error rad)
+
+
+class Calibration:
+    def __init__(self, bus: Bus, keys: Keys, *, progress=print):
+        self.bus = bus
+        self.keys = keys
+        self.progress = progress
+        self.driver = LockstepWheelDriver(bus, keys, name="calibrate", timeout=30.0)
+        self.info = bus.request_when_answering(keys.sim_info, None, SimInfo, timeout=SIM_START_TIMEOUT_S)
+
+    def reset(self, theta: float = 0.0) -> Snapshot:
+        reply = self.bus.request(self.keys.sim_reset, ResetRequest(theta=theta), ResetReply, timeout=10.0)
+        self.driver.hold(1) if self.driver.clock else self.driver.start()
+        while self.driver.clock.stamp_ns <= reply.stamp_ns:
+            self.driver.hold(1)
+        return self.driver.snapshot()
+
+    # -- 1. the seed's method ------------------------------------------------------------
+
+    def seed_runs(self, runs: int) -> tuple[list[float], list[float]]:
+        dx, dtheta = [], []
+        for i in range(runs):
+            start = self.reset()
+            end = self.driver.drive(SEED_RATE, SEED_RATE, SEED_DURATION).end
+            dx.append(end.truth.x - start.truth.x)
+            self.progress(f"seed method: straight run {i + 1}/{runs}: dx = {dx[-1]:.4f} m")
+        for i in range(runs):
+            start = self.reset()
+            end = self.driver.drive(-SEED_RATE, SEED_RATE, SEED_DURATION).end
+            dtheta.append(wrap_angle(end.truth.theta - start.truth.theta))
+            self.progress(f"seed method: spin {i + 1}/{runs}: dtheta = {dtheta[-1]:.4f} rad")
+        return dx, dtheta
+
+    def gains(self, params: RobotParams) -> tuple[float, float]:
+        """The seed's k_f (a timed move to (1, 0)) and k_r (a timed rotation of pi)."""
+        radius = params.mean_radius
+        start = self.reset()
+        end = self.driver.drive(DRIVE_WHEEL_SPEED, DRIVE_WHEEL_SPEED, 1.0 / (DRIVE_WHEEL_SPEED * radius)).end
+        k_f = 1.0 / (end.truth.x - start.truth.x)
+        start = self.reset()
+        seconds = math.pi * params.separation / (2 * ROTATE_WHEEL_SPEED * radius)
+        end = self.driver.drive(-ROTATE_WHEEL_SPEED, ROTATE_WHEEL_SPEED, seconds).end
+        turned = wrap_angle(end.truth.theta - start.truth.theta) % (2 * math.pi)  # about +pi
+        return k_f, math.pi / turned
+
+    # -- 2. least squares ----------------------------------------------------------------
+
+    def mixed_motion(self, segments: int, rng: random.Random):
+        observations = Observations()
+        for i in range(segments):
+            self.reset(theta=rng.uniform(-math.pi, math.pi))
+            left, right = rng.choice([(3.0, 3.0), (-1.0, 1.0), (1.0, -1.0), (2.0, 3.0), (3.0, 1.5), (0.5, 2.5)])
+            scale = rng.uniform(0.4, 1.0)
+            trace = [self.driver.snapshot()]
+            self.driver.drive(left * scale, right * scale, rng.uniform(1.5, 3.0), trace=trace)
+            for before, after in zip(trace, trace[1:], strict=False):
+                observations.add(_wheels(before), _true_pose(before), _wheels(after), _true_pose(after))
+            self.progress(f"least squares: segment {i + 1}/{segments} "
+                          f"({left * scale:+.2f}, {right * scale:+.2f}) rad/s")
+        return observations.fit()
+
+    # -- 3. UMBmark ----------------------------------------------------------------------
+
+    def squares(self, params: RobotParams, runs: int, side: float, label: str):
+        errors: dict[bool, list[tuple[float, float]]] = {True: [], False: []}
+        for clockwise in (True, False):
+            turn = -math.pi / 2 if clockwise else math.pi / 2
+            for i in range(runs):
+                start = self.reset()
+                end = self._drive_on_odometry(params, [Goal(x=side, y=0.0), Goal(x=0.0, y=0.0, theta=turn)] * 4)
+                errors[clockwise].append((end.truth.x - start.truth.x, end.truth.y - start.truth.y))
+                self.progress(f"UMBmark {label}: {'CW' if clockwise else 'CCW'} square {i + 1}/{runs}: "
+                              f"end error ({errors[clockwise][-1][0]:+.4f}, {errors[clockwise][-1][1]:+.4f}) m")
+        return umbmark(errors[True], errors[False], side, params.radius_left, params.radius_right, params.separation)
+
+    def _drive_on_odometry(self, params: RobotParams, goals: list[Goal]) -> Snapshot:
+        """Closed loop on an odometry of `params`, integrated here from the encoders."""
+        executor = GoalExecutor(params.geometry, mode=CLOSED_LOOP)
+        executor.add_goals(goals)
+        odometry = ArcOdometry(params.geometry)
+        snapshot = self.driver.snapshot()
+        odometry.update(snapshot.stamp_ns, *snapshot.joints.position)
+        while not executor.idle:
+            left, right, _ = executor.step(snapshot.stamp_ns, (odometry.x, odometry.y, odometry.theta))
+            snapshot = self.driver.hold(1, left, right)
+            odometry.update(snapshot.stamp_ns, *snapshot.joints.position)
+        return self.driver.hold(self.driver.ticks_for(0.5))
+
+    # -- 4. held-out path ----------------------------------------------------------------
+
+    def held_out_trace(self) -> list[Snapshot]:
+        """One lap of the seed's rectangle, as raw timed wheel commands, every tick kept."""
+        self.reset()
+        radius, separation = self.info.nominal.radius, self.info.nominal.separation
+        trace = [self.driver.snapshot()]
+        for leg in LAP_LEGS:
+            self.driver.drive(-ROTATE_WHEEL_SPEED, ROTATE_WHEEL_SPEED,
+                              (math.pi / 2) * separation / (2 * ROTATE_WHEEL_SPEED * radius), trace=trace)
+            self.driver.drive(DRIVE_WHEEL_SPEED, DRIVE_WHEEL_SPEED, leg / (DRIVE_WHEEL_SPEED * radius), trace=trace)
+        self.progress("held-out path: one lap of the rectangle driven")
+        return trace
+
+    def run(self, runs: int, segments: int, umbmark_runs: int, side: float, rng: random.Random) -> Report:
+        self.driver.start()
+        dx, dtheta = self.seed_runs(runs)
+        seed = seed_estimate(dx, dtheta, SEED_RATE, SEED_DURATION)
+        seed_params = RobotParams(radius_left=seed.radius, radius_right=seed.radius, separation=seed.separation,
+                                  method="seed")
+        k_f, k_r = self.gains(seed_params)
+        seed_params = _with(seed_params, k_f=k_f, k_r=k_r)
+        fit = self.mixed_motion(segments, rng)
+        nominal = RobotParams()
+        before = self.squares(nominal, umbmark_runs, side, "nominal")
+        umb_params = RobotParams(radius_left=before.radius_left, radius_right=before.radius_right,
+                                 separation=before.separation, method="umbmark")
+        after = self.squares(umb_params, umbmark_runs, side, "corrected")
+        ls_params = RobotParams(radius_left=fit.radius_left, radius_right=fit.radius_right,
+                                separation=fit.separation, method="least squares")
+        k_f, k_r = self.gains(ls_params)
+        trace = self.held_out_trace()
+        held_out = {name: odometry_error(trace, p) for name, p in
+                    (("nominal", nominal), ("seed", seed_params), ("least squares", ls_params),
+                     ("umbmark", umb_params))}
+        params = _with(ls_params, k_f=k_f, k_r=k_r, date=datetime.now(UTC).isoformat(timespec="seconds"),
+                       residuals={"rms_heading_rad": fit.rms_heading_residual,
+                                  "rms_distance_m": fit.rms_distance_residual,
+                                  "stderr_radius_left_m": fit.stderr_radius_left,
+                                  "stderr_radius_right_m": fit.stderr_radius_right,
+                                  "stderr_separation_m": fit.stderr_separation,
+                                  "held_out_end_error_m": held_out["least squares"][0]})
+        return Report(dx, dtheta, seed, seed_params, fit, before, after, umb_params, params, held_out)
+
+
+def _with(params: RobotParams, **changes) -> RobotParams:
+    return msgspec.structs.replace(params, **changes)
+
+
+def _wheels(snapshot: Snapshot) -> tuple[float, float]:
+    left, right = snapshot.joints.position
+    return left, right
+
+
+def _true_pose(snapshot: Snapshot) -> tuple[float, float, float]:
+    return snapshot.truth.x, snapshot.truth.y, snapshot.truth.theta
+
+
+def odometry_error(trace: list[Snapshot], params: RobotParams) -> tuple[float, float]:
+    """End error (position m, heading rad) of odometry with `params` over a recorded drive."""
+    samples = ((s.stamp_ns, *_wheels(s)) for s in trace)
+    return replayed_odometry_error(params.geometry, _true_pose(trace[0]), samples, _true_pose(trace[-1]))
+
+
+def print_report(r: Report) -> None:
+    print("\nTable 1 - straight runs at 1 rad/s for 4 s (dx, m)")
+    print("  " + "  ".join(f"{v:.4f}" for v in r.dx))
+    print(f"  median {r.seed.dx_median:.5f}  MAD {r.seed.dx_mad:.2e}   (seed: median 0.20, runs 2, 6, 8, 10 late)")
+    print("Table 2 - spins at 1 rad/s for 4 s (dtheta, rad)")
+    print("  " + "  ".join(f"{v:.4f}" for v in r.dtheta))
+    print(f"  median {r.seed.dtheta_median:.5f}  MAD {r.seed.dtheta_mad:.2e}   (seed: median 1.25, run 8 late)")
+    print(f"seed method: r = {r.seed.radius:.5f} m, l = {r.seed.separation:.5f} m, "
+          f"k_f = {r.seed_params.k_f:.5f}, k_r = {r.seed_params.k_r:.5f}   (seed: 0.05, 0.32, 1.00802, 0.97595)")
+    f = r.least_squares
+    print(f"least squares ({f.observations} ticks): r_L = {f.radius_left:.5f} +- {f.stderr_radius_left:.1e} m, "
+          f"r_R = {f.radius_right:.5f} +- {f.stderr_radius_right:.1e} m, b = {f.separation:.5f} +- "
+          f"{f.stderr_separation:.1e} m; rms residuals {f.rms_heading_residual:.1e} rad, "
+          f"{f.rms_distance_residual:.1e} m per tick")
+    for name, u in (("before", r.umbmark_before), ("after", r.umbmark_after)):
+        print(f"UMBmark {name}: CW centre ({u.cw_centre[0]:+.4f}, {u.cw_centre[1]:+.4f}) m, CCW centre "
+              f"({u.ccw_centre[0]:+.4f}, {u.ccw_centre[1]:+.4f}) m, E_max,syst = {u.e_max_syst:.4f} m, "
+              f"E_b = {u.e_b:.5f}, E_d = {u.e_d:.5f}")
+    print(f"\n{'method':<15}{'r_L m':>10}{'r_R m':>10}{'b m':>10}{'held-out end error':>21}{'heading':>10}")
+    rows = (("nominal", RobotParams()), ("seed", r.seed_params), ("least squares", r.params),
+            ("umbmark", r.umbmark_params))
+    for name, p in rows:
+        error, heading = r.held_out[name]
+        print(f"{name:<15}{p.radius_left:>10.5f}{p.radius_right:>10.5f}{p.separation:>10.5f}"
+              f"{error:>19.4f} m{heading:>8.4f} rad")

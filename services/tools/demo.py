@@ -1,0 +1,87 @@
+"""`wheelmesh demo`: the main job. `up` + `mission boxes --laps 10` + a clean shutdown.
+
+Starts every service in lockstep (as fast as the mesh allows, deterministic), runs the
+seed's ten laps around the boxes, prints Table 3 and the per-lap figures, writes
+`summary.json` beside the logs, markers and recording in `runs/<timestamp>/`, stops
+every service and exits 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import threading
+
+import msgspec
+
+from services.tools.boxes_mission import BoxesMission, print_report
+from services.tools.calibration import calibrate
+from shared.contract.summary import write_summary
+from shared.mesh.service import ConfigError
+from shared.mesh.supervision import ServiceDied, ServiceMesh, add_mesh_arguments, mesh_options
+
+log = logging.getLogger("wheelmesh.demo")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_mesh_arguments(parser, realtime_default=0.0)  # minutes, not the seed's 21
+    parser.add_argument("--laps", type=int, default=10, help="laps around the boxes (default 10)")
+    parser.add_argument("--timeout", type=float, default=3600.0, help="wall seconds before giving up")
+    parser.add_argument("--calibrate", action="store_true",
+                        help="run `wheelmesh calibrate` on this robot first and use its calibration.toml")
+
+
+def run(args: argparse.Namespace) -> int:
+    if not 1 <= args.laps <= 1000:
+        raise ConfigError("--laps must be between 1 and 1000")
+    options = mesh_options(args)
+    if args.calibrate:
+        path = options.run_dir / "calibration.toml"
+        calibrate(path, sim_args=options.sim_args, log_dir=options.run_dir)
+        options.params = str(path)
+    stop = threading.Event()
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda *_: stop.set())
+    mesh = ServiceMesh(options)
+    mesh.start()
+    status = 1
+    try:
+        info = mesh.wait_ready()
+        print(f"wheelmesh demo: {', '.join(mesh.services)} up ({info.pacing}); "
+              f"{args.laps} laps, {options.control_mode}; run directory {options.run_dir}", flush=True)
+        mission = BoxesMission(mesh.bus, mesh.keys, stop=stop)
+        watchdog = threading.Thread(target=_watch, args=(mesh, stop), daemon=True)
+        watchdog.start()
+        summary = mission.run(args.laps, timeout=args.timeout)
+        if summary is not None:
+            summary = msgspec.structs.replace(summary, params=options.params or "nominal")
+            path = write_summary(summary, options.run_dir)
+            print_report(summary)
+            print(f"\nwrote {path}; logs, markers.jsonl{' and mission.rrd' if options.record else ''} "
+                  f"in {options.run_dir}")
+            status = 0
+        else:
+            status = 130
+    except ServiceDied as exc:
+        log.error("%s", exc)
+    except (RuntimeError, TimeoutError) as exc:
+        log.error("%s", exc)
+    finally:
+        stop.set()
+        statuses = mesh.stop()
+    failed = {name: code for name, code in statuses.items() if code != 0}
+    if failed and status == 0:
+        log.error("services did not stop cleanly: %s", failed)
+        status = 1
+    return status
+
+
+def _watch(mesh: ServiceMesh, stop: threading.Event) -> None:
+    """Stop the mission if a service dies under it."""
+    while not stop.wait(0.5):
+        try:
+            mesh.check_alive()
+        except ServiceDied as exc:
+            log.error("%s; stopping", exc)
+            stop.set()

@@ -1,0 +1,2 @@
+"""The wire contract: messages, key expressions, parameters and the course. Imports only
+`shared.core`."""

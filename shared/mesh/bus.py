@@ -1,0 +1,307 @@
+"""Typed publish/subscribe and request/reply over one Zenoh session.
+
+Rules this layer enforces so that services do not have to remember them:
+- payloads are msgspec Structs encoded as msgpack, Zenoh encoding `application/msgpack`;
+- a payload that does not decode into the expected type is logged, counted per key and
+  skipped; it never raises into Zenoh and never stops a service;
+- publishers of data that must not be lost use congestion control BLOCK;
+- Zenoh callbacks only decode and hand over (a handler must not block); queries are
+  answered on the service's own thread via `QueryEvent.answer()`, and a query is always
+  finalised, so no querier is left waiting;
+- warnings about bad input are rate-limited; everything declared is undeclared in
+  reverse order when the bus closes.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+import msgspec
+import zenoh
+
+from shared.contract.messages import ErrorReply, Message
+from shared.mesh.session import wait_for_links_to_settle
+
+MSGPACK = zenoh.Encoding("application/msgpack")
+log = logging.getLogger("wheelmesh.bus")
+
+M = TypeVar("M", bound=Message)
+_encoder = msgspec.msgpack.Encoder()
+
+
+def encode(message: Message) -> bytes:
+    return _encoder.encode(message)
+
+
+class RequestError(RuntimeError):
+    """A query got an error reply, no reply, or a reply that does not decode."""
+
+
+class BadRequest(ValueError):
+    """Raised by a query handler: the reply is an error that carries this message."""
+
+
+@dataclass
+class QueryEvent:
+    """A query waiting in a service's inbox to be answered on the service's thread.
+
+    `answer()` runs the handler and replies; a service that must wait before it can
+    answer keeps the event and calls `reply()` or `reply_error()` later.
+    """
+
+    bus: Bus
+    query: zenoh.Query
+    request_type: type[Message] | None
+    handler: Callable[[Any], Message]
+    deferred: bool = False  # the handler takes this event and replies when it can
+
+    @property
+    def key(self) -> str:
+        return str(self.query.key_expr)
+
+    def request(self) -> Any:
+        """The decoded request; raises BadRequest."""
+        return self.bus.decode_request(self.query, self.request_type)
+
+    def answer(self) -> None:
+        if self.deferred:
+            self.handler(self)
+            return
+        try:
+            self.reply(self.handler(self.request()))
+        except BadRequest as exc:
+            log.warning("bad request on %s: %s", self.query.key_expr, exc)
+            self.reply_error(str(exc))
+        except Exception as exc:  # a bug in a handler must not take the service down
+            log.exception("query handler for %s failed", self.query.key_expr)
+            self.reply_error(f"internal error: {exc}")
+
+    def reply(self, message: Message) -> None:
+        try:
+            self.query.reply(self.query.key_expr, encode(message), encoding=MSGPACK)
+        finally:
+            self.query.drop()  # finalise now so the querier is not left waiting
+
+    def reply_error(self, text: str) -> None:
+        try:
+            self.query.reply_err(encode(ErrorReply(error=text)), encoding=MSGPACK)
+        finally:
+            self.query.drop()
+
+
+@dataclass(frozen=True)
+class RawSample:
+    """A sample handed over undecoded, for a node that decodes on its own thread."""
+
+    key: str
+    payload: bytes
+
+
+class Bus:
+    """A service's typed view of its Zenoh session; closes everything it declared."""
+
+    def __init__(self, session: zenoh.Session):
+        self.session = session
+        self.received: Counter[str] = Counter()
+        self.malformed: Counter[str] = Counter()
+        self._declared: list[Any] = []
+        self._lock = threading.Lock()
+
+    # -- publishing ------------------------------------------------------------------------
+
+    def publisher(self, key: str, *, must_arrive: bool = True) -> TypedPublisher:
+        congestion = zenoh.CongestionControl.BLOCK if must_arrive else zenoh.CongestionControl.DROP
+        pub = self.session.declare_publisher(key, encoding=MSGPACK, congestion_control=congestion)
+        self._declared.append(pub)
+        return TypedPublisher(pub)
+
+    # -- subscribing -----------------------------------------------------------------------
+
+    def subscribe(self, key: str, message_type: type[M], handler: Callable[[M], None]) -> Any:
+        """Call `handler(message)` on Zenoh's thread for each well-formed sample on `key`."""
+        decoder = msgspec.msgpack.Decoder(message_type)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            if sample.kind != zenoh.SampleKind.PUT:
+                return
+            message = self.decode(RawSample(str(sample.key_expr), sample.payload.to_bytes()), decoder)
+            if message is not None:
+                handler(message)
+
+        return self._declare(self.session.declare_subscriber(key, on_sample))
+
+    def subscribe_to(self, key: str, message_type: type[M], inbox: queue.SimpleQueue) -> Any:
+        """Put each well-formed message on `key` into `inbox` (never blocks)."""
+        return self.subscribe(key, message_type, inbox.put)
+
+    def subscribe_raw(self, key: str, inbox: queue.SimpleQueue) -> None:
+        """Put every sample on `key` into `inbox` undecoded, as a `RawSample`; the node
+        decodes it on its own thread with `decode`, which counts it."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            if sample.kind == zenoh.SampleKind.PUT:
+                inbox.put(RawSample(str(sample.key_expr), sample.payload.to_bytes()))
+
+        self._declared.append(self.session.declare_subscriber(key, on_sample))
+
+    def decode(self, sample: RawSample, decoder: msgspec.msgpack.Decoder | None) -> Any:
+        """Count the sample as received and decode it (None: count only); a malformed
+        one is counted and logged, and gives None."""
+        with self._lock:
+            self.received[sample.key] += 1
+        if decoder is None:
+            return None
+        try:
+            return decoder.decode(sample.payload)
+        except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+            self.count_malformed(sample.key, exc)
+            return None
+
+    def count_malformed(self, what: str, exc: Exception | str) -> None:
+        """One more bad input of kind `what` (a key, or a key and the reason)."""
+        with self._lock:
+            self.malformed[what] += 1
+            count = self.malformed[what]
+        # Log the first few and then sparsely: a flood of garbage must not flood the log.
+        if count <= 5 or count % 1000 == 0:
+            log.warning("skipped malformed message #%d on %s: %s", count, what, exc)
+
+    # -- queries ---------------------------------------------------------------------------
+
+    def serve(
+        self,
+        key: str,
+        request_type: type[Message] | None,
+        handler: Callable[[Any], Message],
+        inbox: queue.SimpleQueue,
+        *,
+        deferred: bool = False,
+    ) -> None:
+        """Answer queries on `key` with `handler(request)`, run where `inbox` is drained;
+        `deferred`: `handler(event)` gets the QueryEvent and replies when it can.
+
+        An empty payload decodes to `request_type()` (all defaults) when that is possible.
+        """
+
+        def on_query(query: zenoh.Query) -> None:
+            inbox.put(QueryEvent(self, query, request_type, handler, deferred))
+
+        self._declared.append(self.session.declare_queryable(key, on_query))
+
+    def decode_request(self, query: zenoh.Query, request_type: type[M] | None) -> M | None:
+        if request_type is None:
+            return None
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        if not payload:
+            try:
+                return request_type()
+            except TypeError as exc:
+                raise BadRequest(f"empty request: a {request_type.__name__} is required") from exc
+        try:
+            return msgspec.msgpack.decode(payload, type=request_type)
+        except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+            raise BadRequest(f"malformed {request_type.__name__}: {exc}") from exc
+
+    def request(
+        self,
+        key: str,
+        request: Message | None,
+        reply_type: type[M],
+        *,
+        timeout: float = 5.0,
+    ) -> M:
+        """Send one query and return the first reply. Never call this in a Zenoh callback."""
+        payload = encode(request) if request is not None else None
+        replies = self.session.get(
+            key,
+            payload=payload,
+            encoding=MSGPACK if payload is not None else None,
+            timeout=timeout,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
+        for reply in replies:
+            if reply.ok is not None:
+                try:
+                    return msgspec.msgpack.decode(reply.ok.payload.to_bytes(), type=reply_type)
+                except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+                    raise RequestError(f"{key}: reply is not a {reply_type.__name__}: {exc}") from exc
+            raise RequestError(f"{key}: {_error_text(reply.err.payload.to_bytes())}")
+        raise RequestError(f"{key}: no reply within {timeout:g} s (is the service running?)")
+
+    def request_when_answering(
+        self, key: str, request: Message | None, reply_type: type[M], *, timeout: float,
+        stop: threading.Event | None = None, alive: Callable[[], None] = lambda: None,
+    ) -> M | None:
+        """`request()`, asked again while nobody answers (a service still starting has no
+        queryable yet): the reply, or None if `stop` is set first. An error reply raises at
+        once; `alive()` may raise to give up early (e.g. a service process that died);
+        RequestError after `timeout` wall seconds without an answer."""
+        deadline = time.monotonic() + timeout
+        while True:
+            alive()
+            try:
+                return self.request(key, request, reply_type, timeout=min(2.0, timeout))
+            except RequestError as exc:
+                if "no reply" not in str(exc) or time.monotonic() > deadline:
+                    raise
+            if stop is not None and stop.is_set():
+                return None
+            time.sleep(0.1)
+
+    # -- lifecycle -------------------------------------------------------------------------
+
+    def settle(self, *, first_link_timeout: float = 0.0) -> None:
+        """Wait for our links to settle before declaring what others wait for (see
+        `wait_for_links_to_settle`)."""
+        wait_for_links_to_settle(self.session, first_link_timeout=first_link_timeout)
+
+    def watch_tokens(self, key: str, on_change: Callable[[str, bool], None]) -> None:
+        """`on_change(token_key, alive)` for every liveliness token on `key`, present ones first."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            on_change(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+        self._declared.append(self.session.liveliness().declare_subscriber(key, on_sample, history=True))
+
+    def declare_token(self, key: str) -> Any:
+        return self._declare(self.session.liveliness().declare_token(key))
+
+    def _declare(self, entity: Any) -> Any:
+        self._declared.append(entity)
+        return entity
+
+    def undeclare(self, entity: Any) -> None:
+        """Undeclare one entity before the bus closes (e.g. a temporary token)."""
+        self._declared.remove(entity)
+        entity.undeclare()
+
+    def close(self) -> None:
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except Exception:  # already gone with a dead link; nothing left to free
+                log.debug("undeclare failed", exc_info=True)
+        self._declared.clear()
+        self.session.close()
+
+
+class TypedPublisher:
+    def __init__(self, publisher: zenoh.Publisher):
+        self._publisher = publisher
+
+    def put(self, message: Message) -> None:
+        self._publisher.put(_encoder.encode(message))
+
+
+def _error_text(payload: bytes) -> str:
+    try:
+        return msgspec.msgpack.decode(payload, type=ErrorReply).error
+    except (msgspec.DecodeError, msgspec.ValidationError):
+        return payload.decode("utf-8", "replace")

@@ -1,0 +1,172 @@
+"""What every service process does around its own work: logging, signals, one session,
+and one service loop.
+
+`ServiceContext` opens the session after argument parsing (never before a fork), turns
+SIGINT and SIGTERM into a `stop` event, and on the way out undeclares everything and
+closes the session, so no process hangs at exit.
+
+`Node` is the base of every mesh node: it owns the node's inbox (Zenoh callbacks only
+put decoded messages and queries there), dispatches each event by its type on the node's
+own thread, answers `<service>/stats`, and offers the waits a node needs (pending events
+only, until a wall-clock deadline, until a condition holds). A node takes a bus, keys and
+a stop event, so tests can drive it tick by tick with a fake bus instead of Zenoh.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import queue
+import signal
+import threading
+import time
+from collections.abc import Callable
+from types import FrameType
+from typing import Any
+
+from shared.contract.keys import DEFAULT_ROBOT, Keys
+from shared.contract.messages import Message, ServiceStats
+from shared.mesh.bus import Bus, QueryEvent
+from shared.mesh.session import add_zenoh_arguments, config_from_args, open_session
+
+LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
+FIRST_LINK_TIMEOUT_S = 30.0  # a service started before its hub waits this long for it
+
+
+class ConfigError(ValueError):
+    """An invalid flag or setting: reported as one line, exit status 2."""
+
+
+def setup_logging(level: str | None = None) -> None:
+    level = (level or os.environ.get("WHEELMESH_LOG", "INFO")).upper()
+    logging.basicConfig(level=level, format=LOG_FORMAT)
+
+
+def add_service_arguments(parser: argparse.ArgumentParser, *, zenoh_mode_flag: bool = True) -> None:
+    parser.add_argument("--robot", default=DEFAULT_ROBOT, help="robot name, the key prefix wheelmesh/<robot>/")
+    parser.add_argument("--log-level", default=None, help="DEBUG, INFO, WARNING (default: $WHEELMESH_LOG or INFO)")
+    add_zenoh_arguments(parser, mode_flag=zenoh_mode_flag)
+
+
+class ServiceContext:
+    """`with ServiceContext(args, "odometry") as ctx:` -> ctx.bus, ctx.keys, ctx.stop."""
+
+    def __init__(self, args: argparse.Namespace, name: str, *, hub: bool = False):
+        self.name = name
+        self.log = logging.getLogger(f"wheelmesh.{name}")
+        try:
+            self.keys = Keys(args.robot)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from exc
+        self._config = config_from_args(args, hub=hub)
+        self._hub = hub
+        self.stop = threading.Event()
+        self.bus: Bus | None = None
+
+    def __enter__(self) -> ServiceContext:
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, self._on_signal)
+        self.bus = Bus(open_session(self._config))
+        # Let gossip link us to the peers already there before we declare anything, so
+        # that being ready (answering queries) means receiving everything.
+        self.bus.settle(first_link_timeout=0.0 if self._hub else FIRST_LINK_TIMEOUT_S)
+        self.log.info("session %s open", self.bus.session.info.zid())
+        return self
+
+    def _on_signal(self, signum: int, _frame: FrameType | None) -> None:
+        self.log.info("%s received, shutting down", signal.Signals(signum).name)
+        self.stop.set()
+
+    def __exit__(self, *_exc: object) -> None:
+        if self.bus is not None:
+            if self.bus.malformed:
+                self.log.warning("malformed messages skipped: %s", dict(self.bus.malformed))
+            self.bus.close()
+            self.log.info("session closed")
+
+
+class Node:
+    """One inbox, events dispatched by type on the node's thread; see the module docstring."""
+
+    POLL_S = 0.1  # wall s the loop waits for an event before it checks `stop` again
+
+    def __init__(self, name: str, bus: Bus, keys: Keys, stop: threading.Event):
+        self.name = name
+        self.bus = bus
+        self.keys = keys
+        self.stop = stop
+        self.log = logging.getLogger(f"wheelmesh.{name}")
+        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self._handlers: dict[type, Callable[[Any], None]] = {}
+
+    # -- wiring ------------------------------------------------------------------------------
+
+    def subscribe(self, key: str, message_type: type[Message], handler: Callable[[Any], None]) -> None:
+        """`handler(message)` on the node's thread for each well-formed message on `key`."""
+        self.on(message_type, handler)
+        self.bus.subscribe_to(key, message_type, self.inbox)
+
+    def serve(self, key: str, request_type: type[Message] | None, handler: Callable[[Any], Message], *,
+              deferred: bool = False) -> None:
+        """Answer queries on `key` on the node's thread (see `Bus.serve`)."""
+        self.bus.serve(key, request_type, handler, self.inbox, deferred=deferred)
+
+    def on(self, event_type: type, handler: Callable[[Any], None]) -> None:
+        """`handler(event)` for events of exactly `event_type` put into the inbox."""
+        self._handlers[event_type] = handler
+
+    def serve_stats(self) -> None:
+        """Answer `<service>/stats`. Launchers and tests take an answer as "ready", so a
+        node declares this after its subscriptions and queryables."""
+        self.serve(self.keys.stats(self.name), None, self._stats)
+
+    def _stats(self, _request: None) -> ServiceStats:
+        return ServiceStats(service=self.name, received=dict(self.bus.received), malformed=dict(self.bus.malformed))
+
+    # -- the loop ----------------------------------------------------------------------------
+
+    def run(self) -> None:
+        """Handle events until `stop`, calling `after_event()` after each wait."""
+        while not self.stop.is_set():
+            self.handle_next(self.POLL_S)
+            self.after_event()
+        self.on_stop()
+
+    def after_event(self) -> None:
+        """Work that follows events (a pending tick, deferred replies); none by default."""
+
+    def on_stop(self) -> None:
+        """Last work before the session closes; none by default."""
+
+    def dispatch(self, event: object) -> None:
+        handler = self._handlers.get(type(event))
+        if handler is not None:
+            handler(event)
+        elif isinstance(event, QueryEvent):
+            event.answer()
+        else:
+            self.log.warning("no handler for %s: dropped", type(event).__name__)
+
+    def handle_next(self, timeout: float) -> bool:
+        """Handle one event if one arrives within `timeout` wall seconds."""
+        try:
+            event = self.inbox.get(timeout=timeout) if timeout > 0 else self.inbox.get_nowait()
+        except queue.Empty:
+            return False
+        self.dispatch(event)
+        return True
+
+    def handle_pending(self) -> None:
+        """Handle every event already in the inbox, without waiting."""
+        while self.handle_next(0.0):
+            pass
+
+    def handle_until(self, deadline: float) -> None:
+        """Handle events until the wall clock reaches `deadline` (time.monotonic())."""
+        while not self.stop.is_set():
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                self.handle_pending()
+                return
+            self.handle_next(min(remaining, self.POLL_S))

@@ -1,0 +1,150 @@
+"""Zenoh configuration from the zenoh-python example flags, defined once for every program.
+
+Defaults give a local mesh that needs no router and no multicast: the simulator (the
+"hub") listens on `tcp/127.0.0.1:7447`, every other peer connects there and listens on an
+ephemeral loopback port, and gossip scouting lets the peers find each other directly.
+Precedence: explicit flags > `--config FILE` > `ZENOH_CONFIG` > these defaults.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import time
+
+import zenoh
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+EPHEMERAL_LOOPBACK = "tcp/127.0.0.1:0"
+MODES = ("peer", "client", "router")
+CLIENT_CONNECT_TIMEOUT_MS = 30_000
+
+
+class ZenohConfigError(ValueError):
+    """The Zenoh flags or config file cannot be used; the message says why."""
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser, *, mode_flag: bool = True) -> None:
+    """The zenoh-python example flags. `--zenoh-mode` always works; `-m/--mode` too unless
+    the command uses `--mode` for itself (the controller's open/closed loop)."""
+    group = parser.add_argument_group("zenoh")
+    names = ("--zenoh-mode", "--mode", "-m") if mode_flag else ("--zenoh-mode",)
+    group.add_argument(*names, dest="mode", choices=MODES,
+                       help="session mode (default: peer; router for the simulator, the others' hub)")
+    group.add_argument(
+        "--connect", "-e", action="append", default=None, metavar="ENDPOINT",
+        help=f"endpoint to connect to, repeatable (default for services: {DEFAULT_ENDPOINT})",
+    )
+    group.add_argument(
+        "--listen", "-l", action="append", default=None, metavar="ENDPOINT",
+        help="endpoint to listen on, repeatable",
+    )
+    group.add_argument(
+        "--config", "-c", metavar="FILE", default=None,
+        help="a Zenoh JSON5 config file (default: $ZENOH_CONFIG if set)",
+    )
+    group.add_argument(
+        "--multicast-scouting", action="store_true",
+        help="turn multicast scouting on (it is off by default)",
+    )
+
+
+def build_config(
+    *,
+    mode: str | None = None,
+    connect: list[str] | None = None,
+    listen: list[str] | None = None,
+    config_file: str | None = None,
+    multicast_scouting: bool = False,
+    hub: bool = False,
+) -> zenoh.Config:
+    """A `zenoh.Config`. `hub=True` is the process the others connect to by default."""
+    config_file = config_file or os.environ.get("ZENOH_CONFIG") or None
+    if config_file:
+        try:
+            config = zenoh.Config.from_file(config_file)
+        except Exception as exc:  # zenoh raises ZError with the parser's message
+            raise ZenohConfigError(f"cannot load Zenoh config {config_file}: {exc}") from exc
+    else:
+        config = zenoh.Config()
+        # Loopback defaults only when no file decides the network; a client listens on nothing.
+        if listen is None and mode != "client":
+            listen = [DEFAULT_ENDPOINT] if hub else [EPHEMERAL_LOOPBACK]
+        if connect is None and not hub:
+            connect = [DEFAULT_ENDPOINT]
+    if mode is None and hub and not config_file:
+        # The hub routes for peers that are not (yet) linked to each other: without it,
+        # what a peer publishes before gossip has linked it to a newcomer is lost.
+        mode = "router"
+    _insert(config, "mode", mode)
+    if mode == "client" and not config_file:
+        # A client cannot open without its router: give one started alongside (docker
+        # compose) time to come up instead of failing at once.
+        _insert(config, "connect/timeout_ms", CLIENT_CONNECT_TIMEOUT_MS)
+    _insert(config, "connect/endpoints", connect)
+    _insert(config, "listen/endpoints", listen)
+    if not config_file or multicast_scouting:
+        _insert(config, "scouting/multicast/enabled", multicast_scouting)
+    return config
+
+
+def config_from_args(args: argparse.Namespace, *, hub: bool = False) -> zenoh.Config:
+    return build_config(
+        mode=args.mode,
+        connect=args.connect,
+        listen=args.listen,
+        config_file=args.config,
+        multicast_scouting=args.multicast_scouting,
+        hub=hub,
+    )
+
+
+def free_port() -> int:
+    """A TCP port on loopback that nothing listens on right now."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def open_session(config: zenoh.Config) -> zenoh.Session:
+    try:
+        return zenoh.open(config)
+    except Exception as exc:
+        raise ZenohConfigError(f"cannot open Zenoh session: {exc}") from exc
+
+
+def wait_for_links_to_settle(
+    session: zenoh.Session, *, quiet: float = 0.3, timeout: float = 3.0, first_link_timeout: float = 0.0
+) -> None:
+    """Wait until the session's set of linked peers and routers stops changing (after
+    waiting up to `first_link_timeout` for a first link, e.g. to a hub not up yet).
+
+    Gossip links newcomers to each other directly; what is published on a link in the
+    moment it comes up can miss subscriptions that are still being declared over it.
+    A service waits for this before it announces itself (and is waited for).
+    """
+    def linked() -> set[str]:
+        info = session.info
+        return {str(z) for z in info.peers_zid()} | {str(z) for z in info.routers_zid()}
+
+    first_deadline = time.monotonic() + first_link_timeout
+    while not linked() and time.monotonic() < first_deadline:
+        time.sleep(0.05)
+    deadline = time.monotonic() + timeout
+    last, last_change = linked(), time.monotonic()
+    while time.monotonic() - last_change < quiet and time.monotonic() < deadline:
+        time.sleep(0.05)
+        current = linked()
+        if current != last:
+            last, last_change = current, time.monotonic()
+
+
+def _insert(config: zenoh.Config, key: str, value: object) -> None:
+    if value is None:
+        return
+    try:
+        config.insert_json5(key, json.dumps(value))
+    except Exception as exc:
+        raise ZenohConfigError(f"invalid Zenoh setting {key}={value!r}: {exc}") from exc

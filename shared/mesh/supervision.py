@@ -1,0 +1,232 @@
+"""Service processes, supervised: one `wheelmesh <command>` each, in one run directory.
+
+`ServiceProcess` is one service in its own process group, logging to a file, stopped
+with SIGINT (or SIGTERM) and killed if it will not go. `ServiceMesh` starts every service
+of one robot (what `wheelmesh up`, `demo` and `bench` run): the simulator listens on the
+mesh endpoint (default `tcp/127.0.0.1:7447`, the same as a service started by hand, so
+any Zenoh tool can join), the others connect to it in peer mode. Each logs to
+`<run dir>/<service>.log`; if one dies the mesh says which, and stops the rest.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+
+from shared.contract.keys import DEFAULT_ROBOT, Keys
+from shared.contract.messages import ServiceStats, SimInfo
+from shared.contract.params import ParamsError, load_params
+from shared.core.goal_executor import MODES, OPEN_LOOP
+from shared.mesh.bus import Bus, RequestError
+from shared.mesh.service import ConfigError
+from shared.mesh.session import DEFAULT_ENDPOINT, build_config, open_session
+
+log = logging.getLogger("wheelmesh.supervision")
+REPO = Path(__file__).resolve().parents[2]
+STOP_ORDER = ("controller", "odometry", "markers", "recorder", "sim")
+READY_TIMEOUT_S = 60.0
+
+
+class ServiceProcess:
+    """One `wheelmesh <command>` subprocess in its own process group, logging to a file."""
+
+    def __init__(self, name: str, argv: list[str], log_path: Path):
+        self.name = name
+        self.argv = argv
+        self.log_path = log_path
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        self._log = log_path.open("ab")
+        # A new session: terminal signals reach only the supervisor, which forwards them.
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", *argv],
+            stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            start_new_session=True, cwd=REPO,
+        )
+
+    @property
+    def output(self) -> str:
+        return self.log_path.read_text(errors="replace")
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def send_signal(self, sig: int) -> None:
+        if self.alive():
+            with contextlib.suppress(ProcessLookupError):  # it exited just now
+                os.killpg(self.proc.pid, sig)
+
+    def wait(self, timeout: float) -> int | None:
+        try:
+            return self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            return None
+
+    def stop(self, sig: int | None = signal.SIGINT, timeout: float = 15.0) -> int:
+        """Signal (unless `sig` is None: already signalled), wait, kill if it will not go;
+        the exit status."""
+        if sig is not None:
+            self.send_signal(sig)
+        if self.wait(timeout) is None:
+            log.warning("%s did not stop within %g s: killing it", self.name, timeout)
+            self.send_signal(signal.SIGKILL)
+            self.proc.wait()
+        self._log.close()
+        return self.proc.returncode
+
+
+@dataclass
+class MeshOptions:
+    robot: str = DEFAULT_ROBOT
+    endpoint: str = DEFAULT_ENDPOINT
+    run_dir: Path = Path("runs")
+    params: str | None = None
+    control_mode: str = OPEN_LOOP
+    lockstep: bool = True
+    realtime_factor: float = 0.0
+    record: bool = True
+    gui: bool = False
+    log_level: str | None = None
+    sim_args: list[str] = field(default_factory=list)
+
+
+def add_mesh_arguments(parser: argparse.ArgumentParser, *, realtime_default: float = 1.0) -> None:
+    parser.add_argument("--robot", default=DEFAULT_ROBOT, help="robot name, the key prefix wheelmesh/<robot>/")
+    parser.add_argument("--endpoint", default=DEFAULT_ENDPOINT,
+                        help=f"where the simulator listens and the others connect (default {DEFAULT_ENDPOINT})")
+    parser.add_argument("--run-dir", type=Path, default=None,
+                        help="where logs, markers, recording and summary go (default runs/<timestamp>/)")
+    parser.add_argument("--params", metavar="FILE.toml|PRESET", default=None,
+                        help="believed geometry and gains for odometry and controller (e.g. calibration.toml)")
+    parser.add_argument("--mode", dest="control_mode", choices=MODES, default=OPEN_LOOP, help="controller mode")
+    parser.add_argument("--pacing", choices=("lockstep", "realtime"), default="lockstep",
+                        help="lockstep: every tick waits for controller and odometry (deterministic); "
+                             "realtime: the sim keeps its own pace")
+    parser.add_argument("--realtime-factor", type=float, default=realtime_default,
+                        help=f"sim seconds per wall second, an upper bound in lockstep; 0 = as fast as possible "
+                             f"(default {realtime_default:g})")
+    parser.add_argument("--no-record", action="store_true", help="do not start the Rerun recorder")
+    parser.add_argument("--gui", action="store_true", help="open PyBullet's window")
+    parser.add_argument("--log-level", default=None, help="for every service (default INFO)")
+    parser.add_argument("--sim-arg", action="append", default=[], metavar="ARG",
+                        help="extra argument for `wheelmesh sim`, repeatable (e.g. --sim-arg=--true-separation=0.33)")
+
+
+def mesh_options(args: argparse.Namespace) -> MeshOptions:
+    if args.params is not None:
+        try:
+            load_params(args.params)  # refuse a bad file before anything starts
+        except ParamsError as exc:
+            raise ConfigError(str(exc)) from exc
+    try:
+        Keys(args.robot)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from exc
+    if args.realtime_factor < 0:
+        raise ConfigError("--realtime-factor must be >= 0")
+    return MeshOptions(
+        robot=args.robot, endpoint=args.endpoint, run_dir=args.run_dir or new_run_dir(),
+        params=args.params, control_mode=args.control_mode, lockstep=args.pacing == "lockstep",
+        realtime_factor=args.realtime_factor, record=not args.no_record, gui=args.gui,
+        log_level=args.log_level, sim_args=list(args.sim_arg),
+    )
+
+
+def new_run_dir(root: Path = Path("runs")) -> Path:
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    candidate, n = root / stamp, 1
+    while candidate.exists():
+        n += 1
+        candidate = root / f"{stamp}-{n}"
+    return candidate
+
+
+class ServiceMesh:
+    """Start, watch and stop the services of one robot."""
+
+    def __init__(self, options: MeshOptions):
+        self.options = options
+        self.keys = Keys(options.robot)
+        self.services: dict[str, ServiceProcess] = {}
+        self.bus: Bus | None = None
+
+    def _common(self) -> list[str]:
+        common = ["--robot", self.options.robot]
+        if self.options.log_level:
+            common += ["--log-level", self.options.log_level]
+        return common
+
+    def service_commands(self) -> dict[str, list[str]]:
+        o = self.options
+        connect = ["--connect", o.endpoint]
+        params = ["--params", o.params] if o.params else []
+        pacing = (["--lockstep"] if o.lockstep else []) + ["--realtime-factor", str(o.realtime_factor)]
+        commands = {
+            "sim": ["sim", "--listen", o.endpoint, *pacing, *(["--gui"] if o.gui else []), *o.sim_args],
+            "odometry": ["odometry", *connect, *params],
+            "controller": ["controller", *connect, *params, "--mode", o.control_mode],
+            "markers": ["markers", *connect, "--file", str(o.run_dir / "markers.jsonl")],
+        }
+        if o.record:
+            commands["recorder"] = ["recorder", *connect, "--save", str(o.run_dir / "mission.rrd")]
+        return {name: [argv[0], *self._common(), *argv[1:]] for name, argv in commands.items()}
+
+    def start(self) -> None:
+        self.options.run_dir.mkdir(parents=True, exist_ok=True)
+        for name, argv in self.service_commands().items():
+            self.services[name] = ServiceProcess(name, argv, self.options.run_dir / f"{name}.log")
+        log.info("started %s; logs in %s", ", ".join(self.services), self.options.run_dir)
+        # Our own session only after every child is spawned: never fork with a session open.
+        config = build_config(connect=[self.options.endpoint])
+        self.bus = Bus(open_session(config))
+
+    def wait_ready(self, timeout: float = READY_TIMEOUT_S) -> SimInfo:
+        """Until every service answers over Zenoh; the simulator's world description."""
+        deadline = time.monotonic() + timeout
+        info: SimInfo | None = None
+        for name in self.services:
+            key, reply_type = (self.keys.sim_info, SimInfo) if name == "sim" else (self.keys.stats(name), ServiceStats)
+            try:
+                reply = self.bus.request_when_answering(key, None, reply_type, alive=self.check_alive,
+                                                        timeout=max(deadline - time.monotonic(), 0.0))
+            except RequestError as exc:
+                waiting = list(self.services)[list(self.services).index(name):]
+                raise RuntimeError(f"not ready within {timeout:g} s: {', '.join(waiting)} ({exc})") from exc
+            if name == "sim":
+                info = reply
+        return info
+
+    def check_alive(self) -> None:
+        for name, service in self.services.items():
+            if not service.alive():
+                raise ServiceDied(name, service.proc.returncode, service.log_path)
+
+    def stop(self) -> dict[str, int]:
+        """Stop in an order that lets each finish its work (the sim last); exit statuses."""
+        statuses = {}
+        if self.bus is not None:
+            self.bus.close()
+            self.bus = None
+        names = [n for n in STOP_ORDER if n in self.services] + [n for n in self.services if n not in STOP_ORDER]
+        for name in names:
+            self.services[name].send_signal(signal.SIGINT)
+        for name in names:
+            statuses[name] = self.services[name].stop(None)
+        bad = {n: s for n, s in statuses.items() if s != 0}
+        if bad:
+            log.warning("exit statuses: %s", bad)
+        return statuses
+
+
+class ServiceDied(RuntimeError):
+    def __init__(self, name: str, status: int, log_path: Path):
+        super().__init__(f"service {name} exited with status {status}; see {log_path}")
+        self.name = name
