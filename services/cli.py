@@ -9,13 +9,16 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
+import signal
 import sys
 
 import zenoh
 
 from shared.contract.params import ParamsError
 from shared.mesh.service import ConfigError, setup_logging
-from shared.mesh.session import ZenohConfigError
+from shared.mesh.session import Interrupted, ZenohConfigError
+from shared.mesh.supervision import ServiceDied
 
 COMMANDS: dict[str, tuple[str, str]] = {
     # mesh nodes
@@ -59,12 +62,25 @@ def main(argv: list[str] | None = None) -> int:
     # Zenoh's own log (Rust side): errors only unless RUST_LOG asks for more.
     zenoh.init_log_from_env_or("error")
     run = importlib.import_module(COMMANDS[args.command][0]).run
+    # SIGTERM unwinds like Ctrl-C (finally blocks stop what a command started); services
+    # and supervisors replace both with a stop event of their own.
+    signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
     try:
         return run(args)
     except (ConfigError, ParamsError, ZenohConfigError) as exc:
         parser.exit(2, f"wheelmesh {args.command}: error: {exc}\n")
+    except ServiceDied as exc:  # a tool's service failed: its own words, not a traceback
+        print(f"wheelmesh {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+    except Interrupted as exc:  # asked to stop before it was up: a clean stop
+        logging.getLogger(f"wheelmesh.{args.command}").info("%s", exc)
+        return 0
     except KeyboardInterrupt:
         return 130
+
+
+def _raise_keyboard_interrupt(_signum: int, _frame: object) -> None:
+    raise KeyboardInterrupt
 
 
 if __name__ == "__main__":

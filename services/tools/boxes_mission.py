@@ -13,7 +13,6 @@ from __future__ import annotations
 import math
 import queue
 import sys
-import threading
 import time
 
 from shared.contract.course import LAP_LEGS, lap_goals
@@ -33,22 +32,19 @@ from shared.contract.messages import (
 from shared.contract.summary import Instant, MissionSummary, summarise
 from shared.mesh.bus import Bus
 from shared.mesh.lockstep import LockstepHold
+from shared.mesh.session import Interrupted
 
 SETTLE_S = 0.5  # sim s after the last goal before the final pose is taken
 START_LABEL, END_LABEL = "mission start", "mission end"
 SEED_TABLE3 = {"true": Pose2D(x=-0.44, y=-0.29, theta=-0.31), "odom": Pose2D(x=-3.22, y=0.33, theta=1.43)}
 
 
-class _Stopped(Exception):
-    """`stop` was set while the mission waited for a service."""
-
-
 class BoxesMission:
-    def __init__(self, bus: Bus, keys: Keys, *, stop: threading.Event | None = None,
-                 progress=lambda line: print(line, file=sys.stderr, flush=True)):
+    """Drives the laps over `bus`; it stops waiting as soon as `bus.stop` is set."""
+
+    def __init__(self, bus: Bus, keys: Keys, *, progress=lambda line: print(line, file=sys.stderr, flush=True)):
         self.bus = bus
         self.keys = keys
-        self.stop = stop or threading.Event()
         self.progress = progress
         # Only the (sparse) controller status: the poses of the instants that matter come
         # from markers, so the mission adds no per-tick load to the mesh.
@@ -70,20 +66,18 @@ class BoxesMission:
             except queue.Empty:
                 return
 
-    def _wait(self, condition, what: str, timeout: float) -> bool:
+    def _wait(self, condition, what: str, timeout: float) -> None:
         deadline = time.monotonic() + timeout
         while not condition():
-            if self.stop.is_set():
-                return False
+            if self.bus.stop.is_set():
+                raise Interrupted(f"mission: stopped while waiting for {what}")
             if time.monotonic() > deadline:
                 raise TimeoutError(f"mission: timed out after {timeout:g} s waiting for {what}")
             self._take_status()
-        return True
 
-    def _instant_at(self, stamp_ns: int, label: str, timeout: float) -> Instant | None:
+    def _instant_at(self, stamp_ns: int, label: str, timeout: float) -> Instant:
         """A marker (true and odometry pose) of the tick at `stamp_ns`, once it has passed."""
-        if not self._wait(lambda: self.status.stamp_ns >= stamp_ns, f"sim time {stamp_ns * 1e-9:.3f} s", timeout):
-            return None
+        self._wait(lambda: self.status.stamp_ns >= stamp_ns, f"sim time {stamp_ns * 1e-9:.3f} s", timeout)
         marker = self.bus.request(self.keys.markers_mark, MarkRequest(stamp_ns=stamp_ns, label=label),
                                   Marker, timeout=10.0)
         if marker.odom is None or marker.truth is None:
@@ -92,21 +86,18 @@ class BoxesMission:
 
     def _request(self, key: str, request, reply_type, ready_timeout: float):
         """A request that waits for its service to come up (as under docker compose)."""
-        reply = self.bus.request_when_answering(key, request, reply_type, timeout=ready_timeout, stop=self.stop)
-        if reply is None:
-            raise _Stopped
-        return reply
+        return self.bus.request_when_answering(key, request, reply_type, timeout=ready_timeout)
 
     def run(self, laps: int, *, timeout: float = 3600.0, ready_timeout: float = 60.0) -> MissionSummary | None:
-        """The mission's figures; None if `stop` was set first."""
+        """The mission's figures; None if `bus.stop` was set first."""
         try:
             return self._run(laps, timeout, ready_timeout)
-        except _Stopped:
+        except Interrupted as exc:
+            self.progress(str(exc))
             return None
 
-    def _run(self, laps: int, timeout: float, ready_timeout: float) -> MissionSummary | None:
-        if not self._wait(lambda: self.status is not None, "the controller's status", ready_timeout):
-            return None
+    def _run(self, laps: int, timeout: float, ready_timeout: float) -> MissionSummary:
+        self._wait(lambda: self.status is not None, "the controller's status", ready_timeout)
         if self.status.current_action != "idle":
             raise RuntimeError("the controller is busy with other goals; wait for it or restart it")
         markers_before = len(self._request(self.keys.markers, None, MarkerList, ready_timeout).markers)
@@ -122,8 +113,6 @@ class BoxesMission:
                                      GoalsReply, timeout=10.0)
         target_total = reply.goals_total
         initial = self._instant_at(start_ns, START_LABEL, 60.0)
-        if initial is None:
-            return None
         wall_start, sim_start = time.monotonic(), initial.stamp_ns
         last_report = wall_start
 
@@ -135,11 +124,8 @@ class BoxesMission:
                 self._report_progress(s, target_total - len(goals), len(goals), wall_start, sim_start)
             return s.goals_done >= target_total and s.current_action == "idle"
 
-        if not self._wait(done, f"{len(goals)} goals", timeout):
-            return None
+        self._wait(done, f"{len(goals)} goals", timeout)
         final = self._instant_at(self.status.stamp_ns + int(SETTLE_S * 1e9), END_LABEL, 60.0)
-        if final is None:
-            return None
         wall = time.monotonic() - wall_start
         recorded = self.bus.request(self.keys.markers, None, MarkerList, timeout=5.0).markers[markers_before:]
         markers = [m for m in recorded if m.label not in (START_LABEL, END_LABEL)]

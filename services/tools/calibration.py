@@ -21,6 +21,7 @@ import logging
 import math
 import random
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -35,9 +36,9 @@ from shared.core.calibration import Observations, replayed_odometry_error, seed_
 from shared.core.goal_executor import CLOSED_LOOP, GoalExecutor
 from shared.core.inverse_kinematics import DRIVE_WHEEL_SPEED, ROTATE_WHEEL_SPEED
 from shared.core.kinematics import ArcOdometry, wrap_angle
-from shared.mesh.bus import Bus
+from shared.mesh.bus import Bus, RequestError
 from shared.mesh.session import build_config, free_port, open_session
-from shared.mesh.supervision import ServiceProcess
+from shared.mesh.supervision import ServiceDied, ServiceProcess
 from shared.mesh.wheel_driver import LockstepWheelDriver, Snapshot
 
 log = logging.getLogger("wheelmesh.calibrate")
@@ -52,9 +53,18 @@ def calibrate(output: Path, *, sim_args: list[str], log_dir: Path, endpoint: str
     sim = ServiceProcess("sim", ["sim", "--listen", endpoint, "--lockstep", "--realtime-factor", "0", *sim_args],
                          log_dir / "calibration-sim.log")
     bus = Bus(open_session(build_config(connect=[endpoint])))
+
+    def sim_alive() -> None:
+        if not sim.alive():
+            raise ServiceDied(sim)
+
     try:
-        session = Calibration(bus, Keys(), progress=lambda line: print(line, file=sys.stderr, flush=True))
+        session = Calibration(bus, Keys(), progress=lambda line: print(line, file=sys.stderr, flush=True),
+                              alive=sim_alive)
         report = session.run(runs, segments, umbmark_runs, side, random.Random(seed))
+    except (TimeoutError, RequestError):
+        sim_alive()  # a sim that died is the reason: say so in its own words
+        raise
     finally:
         bus.close()
         sim.stop()
@@ -80,12 +90,14 @@ class Report:
 
 
 class Calibration:
-    def __init__(self, bus: Bus, keys: Keys, *, progress=print):
+    def __init__(self, bus: Bus, keys: Keys, *, progress=print, alive: Callable[[], None] = lambda: None):
+        """`alive()` raises if the simulator is known to be gone (see Bus.request_when_answering)."""
         self.bus = bus
         self.keys = keys
         self.progress = progress
         self.driver = LockstepWheelDriver(bus, keys, name="calibrate", timeout=30.0)
-        self.info = bus.request_when_answering(keys.sim_info, None, SimInfo, timeout=SIM_START_TIMEOUT_S)
+        self.info = bus.request_when_answering(keys.sim_info, None, SimInfo, timeout=SIM_START_TIMEOUT_S,
+                                               alive=alive)
 
     def reset(self, theta: float = 0.0) -> Snapshot:
         reply = self.bus.request(self.keys.sim_reset, ResetRequest(theta=theta), ResetReply, timeout=10.0)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import logging
 import signal
+import sys
 import threading
 
 import msgspec
@@ -19,7 +20,8 @@ from services.tools.boxes_mission import BoxesMission, print_report
 from services.tools.calibration import calibrate
 from shared.contract.summary import write_summary
 from shared.mesh.service import ConfigError
-from shared.mesh.supervision import ServiceDied, ServiceMesh, add_mesh_arguments, mesh_options
+from shared.mesh.session import Interrupted
+from shared.mesh.supervision import ServiceMesh, add_mesh_arguments, mesh_options
 
 log = logging.getLogger("wheelmesh.demo")
 
@@ -43,30 +45,30 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: stop.set())
-    mesh = ServiceMesh(options)
+    mesh = ServiceMesh(options, stop=stop)
     mesh.start()
     status = 1
     try:
         info = mesh.wait_ready()
         print(f"wheelmesh demo: {', '.join(mesh.services)} up ({info.pacing}); "
               f"{args.laps} laps, {options.control_mode}; run directory {options.run_dir}", flush=True)
-        mission = BoxesMission(mesh.bus, mesh.keys, stop=stop)
-        watchdog = threading.Thread(target=_watch, args=(mesh, stop), daemon=True)
-        watchdog.start()
-        summary = mission.run(args.laps, timeout=args.timeout)
-        if summary is not None:
+        mesh.watch()
+        summary = BoxesMission(mesh.bus, mesh.keys).run(args.laps, timeout=args.timeout)
+        if mesh.died is not None:
+            raise mesh.died
+        if summary is None:
+            status = 130
+        else:
             summary = msgspec.structs.replace(summary, params=options.params or "nominal")
             path = write_summary(summary, options.run_dir)
             print_report(summary)
             print(f"\nwrote {path}; logs, markers.jsonl{' and mission.rrd' if options.record else ''} "
                   f"in {options.run_dir}")
             status = 0
-        else:
-            status = 130
-    except ServiceDied as exc:
-        log.error("%s", exc)
-    except (RuntimeError, TimeoutError) as exc:
-        log.error("%s", exc)
+    except Interrupted:
+        status = 130
+    except (RuntimeError, TimeoutError) as exc:  # ServiceDied among them: the service's own words
+        print(f"wheelmesh demo: error: {exc}", file=sys.stderr, flush=True)
     finally:
         stop.set()
         statuses = mesh.stop()
@@ -75,13 +77,3 @@ def run(args: argparse.Namespace) -> int:
         log.error("services did not stop cleanly: %s", failed)
         status = 1
     return status
-
-
-def _watch(mesh: ServiceMesh, stop: threading.Event) -> None:
-    """Stop the mission if a service dies under it."""
-    while not stop.wait(0.5):
-        try:
-            mesh.check_alive()
-        except ServiceDied as exc:
-            log.error("%s; stopping", exc)
-            stop.set()

@@ -29,7 +29,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--laps must be between 1 and 1000")
     with ServiceContext(args, "mission") as ctx:
         try:
-            summary = BoxesMission(ctx.bus, ctx.keys, stop=ctx.stop).run(
+            summary = BoxesMission(ctx.bus, ctx.keys).run(
                 args.laps, timeout=args.timeout, ready_timeout=args.ready_timeout)
         except (TimeoutError, RequestError, RuntimeError) as exc:
             print(f"wheelmesh mission: error: {exc}", file=sys.stderr)

@@ -7,13 +7,12 @@ stragglers are killed (shared/mesh/supervision.py).
 from __future__ import annotations
 
 import argparse
-import logging
 import signal
+import sys
 import threading
 
-from shared.mesh.supervision import ServiceDied, ServiceMesh, add_mesh_arguments, mesh_options
-
-log = logging.getLogger("wheelmesh.up")
+from shared.mesh.session import Interrupted
+from shared.mesh.supervision import ServiceMesh, add_mesh_arguments, mesh_options
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -21,20 +20,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    mesh = ServiceMesh(mesh_options(args))
     stop = threading.Event()
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: stop.set())
+    mesh = ServiceMesh(mesh_options(args), stop=stop)
     mesh.start()
     status = 0
     try:
         mesh.wait_ready()
         print(f"wheelmesh up: {', '.join(mesh.services)} running; run directory {mesh.options.run_dir}",
               flush=True)
-        while not stop.wait(0.5):
-            mesh.check_alive()
-    except (ServiceDied, RuntimeError) as exc:
-        log.error("%s; stopping the rest", exc)
+        mesh.watch()
+        stop.wait()
+        if mesh.died is not None:
+            raise mesh.died
+    except Interrupted:
+        pass
+    except RuntimeError as exc:  # ServiceDied among them: the service's own words
+        print(f"wheelmesh up: error: {exc}; stopping the rest", file=sys.stderr, flush=True)
         status = 1
     finally:
         mesh.stop()

@@ -27,12 +27,13 @@ import msgspec
 import zenoh
 
 from shared.contract.messages import ErrorReply, Message
-from shared.mesh.session import wait_for_links_to_settle
+from shared.mesh.session import Interrupted, wait_for_links_to_settle
 
 MSGPACK = zenoh.Encoding("application/msgpack")
 log = logging.getLogger("wheelmesh.bus")
 
 M = TypeVar("M", bound=Message)
+STOP_POLL_S = 0.05  # wall s between looks at the stop event while a wait is blocked
 _encoder = msgspec.msgpack.Encoder()
 
 
@@ -42,6 +43,9 @@ def encode(message: Message) -> bytes:
 
 class RequestError(RuntimeError):
     """A query got an error reply, no reply, or a reply that does not decode."""
+
+
+_NO_MORE_REPLIES = object()
 
 
 class BadRequest(ValueError):
@@ -107,8 +111,12 @@ class RawSample:
 class Bus:
     """A service's typed view of its Zenoh session; closes everything it declared."""
 
-    def __init__(self, session: zenoh.Session):
+    def __init__(self, session: zenoh.Session, *, stop: threading.Event | None = None):
+        """`stop`: set by the process's signal handlers; every wait of the bus ends as
+        soon as it is set (raising Interrupted), so a signal is obeyed within
+        STOP_POLL_S at every stage."""
         self.session = session
+        self.stop = stop or threading.Event()
         self.received: Counter[str] = Counter()
         self.malformed: Counter[str] = Counter()
         self._declared: list[Any] = []
@@ -217,32 +225,46 @@ class Bus:
         *,
         timeout: float = 5.0,
     ) -> M:
-        """Send one query and return the first reply. Never call this in a Zenoh callback."""
+        """Send one query and return the first reply (RequestError if none, or an error;
+        Interrupted if `stop` is set meanwhile). Never call this in a Zenoh callback.
+
+        The replies come through a queue the calling thread waits on, a little at a time,
+        so that a stop request interrupts the wait (a plain Zenoh reply channel blocks
+        signal handlers until the query's timeout)."""
         payload = encode(request) if request is not None else None
-        replies = self.session.get(
+        replies: queue.SimpleQueue = queue.SimpleQueue()
+        self.session.get(
             key,
+            zenoh.handlers.Callback(replies.put, lambda: replies.put(_NO_MORE_REPLIES)),
             payload=payload,
             encoding=MSGPACK if payload is not None else None,
             timeout=timeout,
             congestion_control=zenoh.CongestionControl.BLOCK,
         )
-        for reply in replies:
+        while True:
+            try:
+                reply = replies.get(timeout=STOP_POLL_S)
+            except queue.Empty:
+                if self.stop.is_set():
+                    raise Interrupted(f"{key}: stopped while waiting for a reply") from None
+                continue
+            if reply is _NO_MORE_REPLIES:
+                raise RequestError(f"{key}: no reply within {timeout:g} s (is the service running?)")
             if reply.ok is not None:
                 try:
                     return msgspec.msgpack.decode(reply.ok.payload.to_bytes(), type=reply_type)
                 except (msgspec.DecodeError, msgspec.ValidationError) as exc:
                     raise RequestError(f"{key}: reply is not a {reply_type.__name__}: {exc}") from exc
             raise RequestError(f"{key}: {_error_text(reply.err.payload.to_bytes())}")
-        raise RequestError(f"{key}: no reply within {timeout:g} s (is the service running?)")
 
     def request_when_answering(
         self, key: str, request: Message | None, reply_type: type[M], *, timeout: float,
-        stop: threading.Event | None = None, alive: Callable[[], None] = lambda: None,
-    ) -> M | None:
+        alive: Callable[[], None] = lambda: None,
+    ) -> M:
         """`request()`, asked again while nobody answers (a service still starting has no
-        queryable yet): the reply, or None if `stop` is set first. An error reply raises at
-        once; `alive()` may raise to give up early (e.g. a service process that died);
-        RequestError after `timeout` wall seconds without an answer."""
+        queryable yet). An error reply raises at once; `alive()` may raise to give up early
+        (e.g. a service process that died); RequestError after `timeout` wall seconds
+        without an answer, Interrupted when `stop` is set."""
         deadline = time.monotonic() + timeout
         while True:
             alive()
@@ -251,16 +273,16 @@ class Bus:
             except RequestError as exc:
                 if "no reply" not in str(exc) or time.monotonic() > deadline:
                     raise
-            if stop is not None and stop.is_set():
-                return None
-            time.sleep(0.1)
+            if self.stop.wait(0.1):
+                raise Interrupted(f"{key}: stopped while waiting for the service to answer")
 
     # -- lifecycle -------------------------------------------------------------------------
 
     def settle(self, *, first_link_timeout: float = 0.0) -> None:
         """Wait for our links to settle before declaring what others wait for (see
-        `wait_for_links_to_settle`)."""
-        wait_for_links_to_settle(self.session, first_link_timeout=first_link_timeout)
+        `wait_for_links_to_settle`); Interrupted when `stop` is set meanwhile."""
+        if not wait_for_links_to_settle(self.session, first_link_timeout=first_link_timeout, stop=self.stop):
+            raise Interrupted("stopped while waiting for links")
 
     def watch_tokens(self, key: str, on_change: Callable[[str, bool], None]) -> None:
         """`on_change(token_key, alive)` for every liveliness token on `key`, present ones first."""

@@ -18,7 +18,8 @@ import time
 
 from shared.contract.keys import Keys
 from shared.contract.messages import Clock, Odometry, TickAck, WheelCommand
-from shared.mesh.bus import Bus, RequestError
+from shared.mesh.bus import STOP_POLL_S, Bus, RequestError
+from shared.mesh.session import Interrupted
 
 
 class LockstepHold:
@@ -40,10 +41,16 @@ class LockstepHold:
         self.bus.settle()
         self._entities.append(self.bus.declare_token(self.keys.lockstep_participant(self.name)))
         # The sim repeats its current tick when we join; drain to the newest.
-        try:
-            clock = self._clocks.get(timeout=self.timeout)
-        except queue.Empty:
-            raise TimeoutError(f"no sim clock within {self.timeout:g} s: is the sim running?") from None
+        deadline = time.monotonic() + self.timeout
+        while True:
+            try:
+                clock = self._clocks.get(timeout=STOP_POLL_S)
+                break
+            except queue.Empty:
+                if self.bus.stop.is_set():
+                    raise Interrupted("stopped while waiting for the sim's clock") from None
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"no sim clock within {self.timeout:g} s: is the sim running?") from None
         time.sleep(0.05)
         while not self._clocks.empty():
             clock = self._clocks.get_nowait()

@@ -28,7 +28,7 @@ from typing import Any
 from shared.contract.keys import DEFAULT_ROBOT, Keys
 from shared.contract.messages import Message, ServiceStats
 from shared.mesh.bus import Bus, QueryEvent
-from shared.mesh.session import add_zenoh_arguments, config_from_args, open_session
+from shared.mesh.session import Interrupted, add_zenoh_arguments, config_from_args, open_session
 
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 FIRST_LINK_TIMEOUT_S = 30.0  # a service started before its hub waits this long for it
@@ -67,10 +67,15 @@ class ServiceContext:
     def __enter__(self) -> ServiceContext:
         for signum in (signal.SIGINT, signal.SIGTERM):
             signal.signal(signum, self._on_signal)
-        self.bus = Bus(open_session(self._config))
-        # Let gossip link us to the peers already there before we declare anything, so
-        # that being ready (answering queries) means receiving everything.
-        self.bus.settle(first_link_timeout=0.0 if self._hub else FIRST_LINK_TIMEOUT_S)
+        self.log.info("opening the Zenoh session")
+        self.bus = Bus(open_session(self._config, stop=self.stop), stop=self.stop)
+        try:
+            # Let gossip link us to the peers already there before we declare anything,
+            # so that being ready (answering queries) means receiving everything.
+            self.bus.settle(first_link_timeout=0.0 if self._hub else FIRST_LINK_TIMEOUT_S)
+        except Interrupted:
+            self.__exit__()
+            raise
         self.log.info("session %s open", self.bus.session.info.zid())
         return self
 
@@ -80,9 +85,10 @@ class ServiceContext:
 
     def __exit__(self, *_exc: object) -> None:
         if self.bus is not None:
-            if self.bus.malformed:
-                self.log.warning("malformed messages skipped: %s", dict(self.bus.malformed))
-            self.bus.close()
+            bus, self.bus = self.bus, None
+            if bus.malformed:
+                self.log.warning("malformed messages skipped: %s", dict(bus.malformed))
+            bus.close()
             self.log.info("session closed")
 
 
@@ -127,10 +133,14 @@ class Node:
     # -- the loop ----------------------------------------------------------------------------
 
     def run(self) -> None:
-        """Handle events until `stop`, calling `after_event()` after each wait."""
-        while not self.stop.is_set():
-            self.handle_next(self.POLL_S)
-            self.after_event()
+        """Handle events until `stop`, calling `after_event()` after each wait; a wait
+        the stop interrupted (a pending request) ends the loop the same way."""
+        try:
+            while not self.stop.is_set():
+                self.handle_next(self.POLL_S)
+                self.after_event()
+        except Interrupted as exc:
+            self.log.info("%s", exc)
         self.on_stop()
 
     def after_event(self) -> None:

@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import socket
+import threading
 import time
 
 import zenoh
@@ -20,10 +22,15 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 EPHEMERAL_LOOPBACK = "tcp/127.0.0.1:0"
 MODES = ("peer", "client", "router")
 CLIENT_CONNECT_TIMEOUT_MS = 30_000
+log = logging.getLogger("wheelmesh.session")
 
 
 class ZenohConfigError(ValueError):
     """The Zenoh flags or config file cannot be used; the message says why."""
+
+
+class Interrupted(Exception):
+    """The process was asked to stop (SIGINT/SIGTERM) while it waited: not a failure."""
 
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser, *, mode_flag: bool = True) -> None:
@@ -108,37 +115,62 @@ def free_port() -> int:
         return sock.getsockname()[1]
 
 
-def open_session(config: zenoh.Config) -> zenoh.Session:
-    try:
-        return zenoh.open(config)
-    except Exception as exc:
-        raise ZenohConfigError(f"cannot open Zenoh session: {exc}") from exc
+def open_session(config: zenoh.Config, *, stop: threading.Event | None = None) -> zenoh.Session:
+    """`zenoh.open(config)`, on a helper thread: a client waiting for its router blocks
+    inside Zenoh (up to its connect timeout) where no signal handler can run, so the
+    caller's thread waits instead, and gives up (Interrupted) as soon as `stop` is set."""
+    outcome: dict[str, object] = {}
+
+    def open_it() -> None:
+        try:
+            outcome["session"] = zenoh.open(config)
+        except Exception as exc:
+            outcome["error"] = exc
+
+    opener = threading.Thread(target=open_it, name="zenoh-open", daemon=True)
+    opener.start()
+    while opener.is_alive():
+        opener.join(0.05)
+        if stop is not None and stop.is_set() and opener.is_alive():
+            raise Interrupted("stopped while opening the Zenoh session")
+    if "error" in outcome:
+        raise ZenohConfigError(f"cannot open Zenoh session: {outcome['error']}") from outcome["error"]
+    return outcome["session"]
 
 
 def wait_for_links_to_settle(
-    session: zenoh.Session, *, quiet: float = 0.3, timeout: float = 3.0, first_link_timeout: float = 0.0
-) -> None:
+    session: zenoh.Session, *, quiet: float = 0.3, timeout: float = 3.0, first_link_timeout: float = 0.0,
+    stop: threading.Event | None = None,
+) -> bool:
     """Wait until the session's set of linked peers and routers stops changing (after
-    waiting up to `first_link_timeout` for a first link, e.g. to a hub not up yet).
+    waiting up to `first_link_timeout` for a first link, e.g. to a hub not up yet);
+    False if `stop` was set first.
 
     Gossip links newcomers to each other directly; what is published on a link in the
     moment it comes up can miss subscriptions that are still being declared over it.
     A service waits for this before it announces itself (and is waited for).
     """
+    stop = stop or threading.Event()
+
     def linked() -> set[str]:
         info = session.info
         return {str(z) for z in info.peers_zid()} | {str(z) for z in info.routers_zid()}
 
     first_deadline = time.monotonic() + first_link_timeout
+    if not linked() and first_link_timeout > 0:
+        log.info("waiting up to %g s for a first link", first_link_timeout)
     while not linked() and time.monotonic() < first_deadline:
-        time.sleep(0.05)
+        if stop.wait(0.05):
+            return False
     deadline = time.monotonic() + timeout
     last, last_change = linked(), time.monotonic()
     while time.monotonic() - last_change < quiet and time.monotonic() < deadline:
-        time.sleep(0.05)
+        if stop.wait(0.05):
+            return False
         current = linked()
         if current != last:
             last, last_change = current, time.monotonic()
+    return True
 
 
 def _insert(config: zenoh.Config, key: str, value: object) -> None:

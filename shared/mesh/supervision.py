@@ -14,9 +14,11 @@ import argparse
 import contextlib
 import logging
 import os
+import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from datetime import datetime
@@ -34,6 +36,10 @@ log = logging.getLogger("wheelmesh.supervision")
 REPO = Path(__file__).resolve().parents[2]
 STOP_ORDER = ("controller", "odometry", "markers", "recorder", "sim")
 READY_TIMEOUT_S = 60.0
+WATCH_PERIOD_S = 0.2  # wall s between looks at the service processes
+# What a service prints when it fails: argparse's "error:", logging's "ERROR", a traceback's
+# last line ("SomethingError: ...", "...Exception: ...").
+ERROR_LINE = re.compile(r"error|exception", re.IGNORECASE)
 
 
 class ServiceProcess:
@@ -55,6 +61,16 @@ class ServiceProcess:
     @property
     def output(self) -> str:
         return self.log_path.read_text(errors="replace")
+
+    def last_error(self) -> str:
+        """The service's own last word on what went wrong: its last line that reports an
+        error (a one-line flag error, a logged ERROR, a traceback's exception), else its
+        last line."""
+        lines = [line.strip() for line in self.output.splitlines() if line.strip()]
+        for line in reversed(lines):
+            if ERROR_LINE.search(line):
+                return line
+        return lines[-1] if lines else "(no output)"
 
     def alive(self) -> bool:
         return self.proc.poll() is None
@@ -152,11 +168,14 @@ def new_run_dir(root: Path = Path("runs")) -> Path:
 class ServiceMesh:
     """Start, watch and stop the services of one robot."""
 
-    def __init__(self, options: MeshOptions):
+    def __init__(self, options: MeshOptions, *, stop: threading.Event | None = None):
+        """`stop`: the supervisor's own stop event; its bus's waits end when it is set."""
         self.options = options
+        self.stop_event = stop or threading.Event()
         self.keys = Keys(options.robot)
         self.services: dict[str, ServiceProcess] = {}
         self.bus: Bus | None = None
+        self.died: ServiceDied | None = None  # the first service that exited under `watch`
 
     def _common(self) -> list[str]:
         common = ["--robot", self.options.robot]
@@ -183,10 +202,12 @@ class ServiceMesh:
         self.options.run_dir.mkdir(parents=True, exist_ok=True)
         for name, argv in self.service_commands().items():
             self.services[name] = ServiceProcess(name, argv, self.options.run_dir / f"{name}.log")
-        log.info("started %s; logs in %s", ", ".join(self.services), self.options.run_dir)
+        log.info("started %s; logs in %s", ", ".join(f"{name} pid {service.proc.pid}"
+                                                     for name, service in self.services.items()),
+                 self.options.run_dir)
         # Our own session only after every child is spawned: never fork with a session open.
         config = build_config(connect=[self.options.endpoint])
-        self.bus = Bus(open_session(config))
+        self.bus = Bus(open_session(config, stop=self.stop_event), stop=self.stop_event)
 
     def wait_ready(self, timeout: float = READY_TIMEOUT_S) -> SimInfo:
         """Until every service answers over Zenoh; the simulator's world description."""
@@ -204,10 +225,24 @@ class ServiceMesh:
                 info = reply
         return info
 
+    def watch(self) -> None:
+        """From now on, a service that exits sets `died` and the stop event, so whatever
+        waits on the mesh's bus gives up at once."""
+
+        def watchdog() -> None:
+            while not self.stop_event.wait(WATCH_PERIOD_S):
+                try:
+                    self.check_alive()
+                except ServiceDied as exc:
+                    self.died = exc
+                    self.stop_event.set()
+
+        threading.Thread(target=watchdog, name="watchdog", daemon=True).start()
+
     def check_alive(self) -> None:
-        for name, service in self.services.items():
+        for service in self.services.values():
             if not service.alive():
-                raise ServiceDied(name, service.proc.returncode, service.log_path)
+                raise ServiceDied(service)
 
     def stop(self) -> dict[str, int]:
         """Stop in an order that lets each finish its work (the sim last); exit statuses."""
@@ -227,6 +262,9 @@ class ServiceMesh:
 
 
 class ServiceDied(RuntimeError):
-    def __init__(self, name: str, status: int, log_path: Path):
-        super().__init__(f"service {name} exited with status {status}; see {log_path}")
-        self.name = name
+    """A service exited while it should run; the message carries its own last error."""
+
+    def __init__(self, service: ServiceProcess):
+        super().__init__(f"service {service.name} exited with status {service.proc.returncode}: "
+                         f"{service.last_error()} (log: {service.log_path})")
+        self.name = service.name
