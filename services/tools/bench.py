@@ -99,10 +99,13 @@ def mesh_against_bare(laps: int, control_hz: int) -> dict:
     mesh.start()
     try:
         mesh.wait_ready()
+        mesh.watch()
         summary = BoxesMission(mesh.bus, mesh.keys, progress=lambda _line: None).run(laps)
+        if mesh.died is not None:
+            raise mesh.died  # its log stays in run_dir
     finally:
         mesh.stop()
-        shutil.rmtree(run_dir, ignore_errors=True)
+    shutil.rmtree(run_dir, ignore_errors=True)
     ticks = round(summary.sim_time_s * control_hz)
     bare_s = bare_loop("overhead", f"--laps={laps}", f"--control-hz={control_hz}", f"--ticks={ticks}")["wall_s"]
     row = {"laps": laps, "control_hz": control_hz, "sim_time_s": summary.sim_time_s, "ticks": ticks,
