@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from services.tools.calibration import Calibration, odometry_error
-from shared.contract.messages import Goal
+from shared.contract.messages import Goal, ResetReply, ResetRequest, SimInfo
 from shared.contract.params import ParamsError, RobotParams, load_params
 from shared.core.calibration import fit_least_squares, pose_increment, seed_estimate, umbmark
 from shared.core.goal_executor import CLOSED_LOOP, GoalExecutor
@@ -153,3 +153,45 @@ def test_the_seed_method_on_the_nominal_robot_gives_the_seeds_r_and_l(mesh: Loca
     assert estimate.radius == pytest.approx(0.05, abs=0.0005)  # seed: 0.05 m
     assert estimate.separation == pytest.approx(0.32, abs=0.005)  # seed: 0.32 m
     assert max(dx) - min(dx) < 1e-9  # lockstep: no late run, unlike the seed's Table 1
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize(("world", "touched"), [("boxes", {"box_south"}), ("open", set())])
+def test_the_sim_reports_what_touches_the_robot(mesh: LocalMesh, world, touched):
+    mesh.start_sim("--world", world)
+    calibration = Calibration(mesh.bus, mesh.keys, progress=lambda _line: None)
+    calibration.driver.start()
+    reply = mesh.bus.request(mesh.keys.sim_reset, ResetRequest(x=-0.5, y=0.9, theta=math.pi), ResetReply)
+    assert (reply.x, reply.y) == pytest.approx((-0.5, 0.9), abs=1e-3)
+    segment = calibration.driver.drive(3.0, 3.0, 6.0)  # 0.9 m west, into box_south's east face (x = -1.15)
+    assert set(segment.contacts) == touched
+    assert set(segment.end.truth.contacts) == touched  # still pushing against it at the end
+    info = mesh.bus.request(mesh.keys.sim_info, None, SimInfo)
+    assert info.world == world and len(info.boxes) == (3 if world == "boxes" else 0)
+
+
+@pytest.mark.integration
+def test_a_robot_two_percent_off_nominal_calibrates_on_the_open_floor_with_no_contact(tmp_path):
+    """r_L -2 %, r_R +2 %, b +2 %: on the boxes course its nominal held-out lap curves into
+    box_north and pushes against it (least squares then shows 0.062 m, measured on a
+    slipping robot); on the open floor nothing touches it, and least squares' held-out
+    error is a small fraction of the nominal one."""
+    output = tmp_path / "calibration.toml"
+    result = subprocess.run(
+        [sys.executable, "-m", "services.cli", "calibrate", "--runs", "3", "--segments", "8", "--umbmark-runs", "1",
+         "--output", str(output), "--log-dir", str(tmp_path), "--sim-arg=--true-radius-left=0.049",
+         "--sim-arg=--true-radius-right=0.051", "--sim-arg=--true-separation=0.3264"],
+        cwd=REPO, capture_output=True, text=True, timeout=600, stdin=subprocess.DEVNULL)
+    assert result.returncode == 0, result.stderr[-3000:]
+    params = load_params(output)
+    assert set(params.contacts) == {"seed straight runs", "seed spins", "gain drives", "least-squares segments",
+                                    "UMBmark squares", "held-out lap"}
+    assert all(verdict.startswith("no contact") for verdict in params.contacts.values()), params.contacts
+    assert "contacts (anything but the ground" in result.stdout
+    rows = {line.split()[0]: line.split() for line in result.stdout.splitlines()
+            if line.startswith(("nominal ", "least squares"))}
+    nominal_error = float(rows["nominal"][4])
+    least_squares_error = float(rows["least"][5])
+    print(f"held-out end error: nominal {nominal_error} m, least squares {least_squares_error} m")
+    assert least_squares_error * 10 < nominal_error
+    assert params.radius_left == pytest.approx(0.049, rel=2e-3) and params.separation == pytest.approx(0.3264, rel=2e-3)

@@ -22,7 +22,7 @@ import math
 import random
 import sys
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -50,8 +50,9 @@ def calibrate(output: Path, *, sim_args: list[str], log_dir: Path, endpoint: str
               segments: int = 40, umbmark_runs: int = 5, side: float = 2.0, seed: int = 1) -> Report:
     """The whole procedure against a simulator of its own; prints the report, writes `output`."""
     endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
-    sim = ServiceProcess("sim", ["sim", "--listen", endpoint, "--lockstep", "--realtime-factor", "0", *sim_args],
-                         log_dir / "calibration-sim.log")
+    # An open floor: nothing but the ground may touch the robot while it is measured.
+    sim = ServiceProcess("sim", ["sim", "--listen", endpoint, "--lockstep", "--realtime-factor", "0",
+                                 "--world", "open", *sim_args], log_dir / "calibration-sim.log")
     bus = Bus(open_session(build_config(connect=[endpoint])))
 
     def sim_alive() -> None:
@@ -87,6 +88,30 @@ class Report:
     umbmark_params: RobotParams
     params: RobotParams
     held_out: dict[str, tuple[float, float]]  # method -> (end position error m, heading error rad)
+    contacts: dict[str, str]  # kind of drive -> "no contact", or what touched and which were refused
+
+
+@dataclass
+class ContactCheck:
+    """What touched the robot during the drives of one kind (e.g. "seed straight runs"):
+    a drive that touched anything but the ground measures a pushing, slipping robot."""
+
+    refuse: bool  # refused drives are left out of the fit; the others are only reported
+    drives: int = 0
+    touched: list[str] = field(default_factory=list)
+
+    def clean(self, label: str, contacts: dict[str, int]) -> bool:
+        self.drives += 1
+        if contacts:
+            what = ", ".join(f"{body} from {stamp * 1e-9:.2f} s" for body, stamp in contacts.items())
+            self.touched.append(f"{label}: {what}")
+        return not contacts
+
+    def verdict(self) -> str:
+        if not self.touched:
+            return f"no contact ({self.drives} drive{'s' if self.drives != 1 else ''})"
+        outcome = "refused" if self.refuse else "kept, so its figures are measured on a robot that touched"
+        return f"{len(self.touched)} of {self.drives} touched ({outcome}): " + "; ".join(self.touched)
 
 
 class Calibration:
@@ -98,6 +123,12 @@ class Calibration:
         self.driver = LockstepWheelDriver(bus, keys, name="calibrate", timeout=30.0)
         self.info = bus.request_when_answering(keys.sim_info, None, SimInfo, timeout=SIM_START_TIMEOUT_S,
                                                alive=alive)
+        self.checks = {kind: ContactCheck(refuse) for kind, refuse in (
+            ("seed straight runs", True), ("seed spins", True), ("gain drives", False),
+            ("least-squares segments", True), ("UMBmark squares", True), ("held-out lap", False))}
+
+    def _touched(self, start: Snapshot, end: Snapshot) -> dict[str, int]:
+        return self.driver.contacts_between(start.stamp_ns, end.stamp_ns)
 
     def reset(self, theta: float = 0.0) -> Snapshot:
         reply = self.bus.request(self.keys.sim_reset, ResetRequest(theta=theta), ResetReply, timeout=10.0)
@@ -112,25 +143,35 @@ class Calibration:
         dx, dtheta = [], []
         for i in range(runs):
             start = self.reset()
-            end = self.driver.drive(SEED_RATE, SEED_RATE, SEED_DURATION).end
-            dx.append(end.truth.x - start.truth.x)
-            self.progress(f"seed method: straight run {i + 1}/{runs}: dx = {dx[-1]:.4f} m")
+            segment = self.driver.drive(SEED_RATE, SEED_RATE, SEED_DURATION)
+            moved = segment.end.truth.x - start.truth.x
+            if self.checks["seed straight runs"].clean(f"run {i + 1}", segment.contacts):
+                dx.append(moved)
+            self.progress(f"seed method: straight run {i + 1}/{runs}: dx = {moved:.4f} m")
         for i in range(runs):
             start = self.reset()
-            end = self.driver.drive(-SEED_RATE, SEED_RATE, SEED_DURATION).end
-            dtheta.append(wrap_angle(end.truth.theta - start.truth.theta))
-            self.progress(f"seed method: spin {i + 1}/{runs}: dtheta = {dtheta[-1]:.4f} rad")
+            segment = self.driver.drive(-SEED_RATE, SEED_RATE, SEED_DURATION)
+            turned = wrap_angle(segment.end.truth.theta - start.truth.theta)
+            if self.checks["seed spins"].clean(f"spin {i + 1}", segment.contacts):
+                dtheta.append(turned)
+            self.progress(f"seed method: spin {i + 1}/{runs}: dtheta = {turned:.4f} rad")
+        if not dx or not dtheta:
+            raise RuntimeError("every straight run or every spin touched something: "
+                               f"{self.checks['seed straight runs'].verdict()}; {self.checks['seed spins'].verdict()}")
         return dx, dtheta
 
     def gains(self, params: RobotParams) -> tuple[float, float]:
         """The seed's k_f (a timed move to (1, 0)) and k_r (a timed rotation of pi)."""
         radius = params.mean_radius
         start = self.reset()
-        end = self.driver.drive(DRIVE_WHEEL_SPEED, DRIVE_WHEEL_SPEED, 1.0 / (DRIVE_WHEEL_SPEED * radius)).end
-        k_f = 1.0 / (end.truth.x - start.truth.x)
+        segment = self.driver.drive(DRIVE_WHEEL_SPEED, DRIVE_WHEEL_SPEED, 1.0 / (DRIVE_WHEEL_SPEED * radius))
+        self.checks["gain drives"].clean(f"k_f drive ({params.method})", segment.contacts)
+        k_f = 1.0 / (segment.end.truth.x - start.truth.x)
         start = self.reset()
         seconds = math.pi * params.separation / (2 * ROTATE_WHEEL_SPEED * radius)
-        end = self.driver.drive(-ROTATE_WHEEL_SPEED, ROTATE_WHEEL_SPEED, seconds).end
+        segment = self.driver.drive(-ROTATE_WHEEL_SPEED, ROTATE_WHEEL_SPEED, seconds)
+        self.checks["gain drives"].clean(f"k_r rotation ({params.method})", segment.contacts)
+        end = segment.end
         turned = wrap_angle(end.truth.theta - start.truth.theta) % (2 * math.pi)  # about +pi
         return k_f, math.pi / turned
 
@@ -143,7 +184,9 @@ class Calibration:
             left, right = rng.choice([(3.0, 3.0), (-1.0, 1.0), (1.0, -1.0), (2.0, 3.0), (3.0, 1.5), (0.5, 2.5)])
             scale = rng.uniform(0.4, 1.0)
             trace = [self.driver.snapshot()]
-            self.driver.drive(left * scale, right * scale, rng.uniform(1.5, 3.0), trace=trace)
+            segment = self.driver.drive(left * scale, right * scale, rng.uniform(1.5, 3.0), trace=trace)
+            if not self.checks["least-squares segments"].clean(f"segment {i + 1}", segment.contacts):
+                continue
             for before, after in zip(trace, trace[1:], strict=False):
                 observations.add(_wheels(before), _true_pose(before), _wheels(after), _true_pose(after))
             self.progress(f"least squares: segment {i + 1}/{segments} "
@@ -159,9 +202,14 @@ class Calibration:
             for i in range(runs):
                 start = self.reset()
                 end = self._drive_on_odometry(params, [Goal(x=side, y=0.0), Goal(x=0.0, y=0.0, theta=turn)] * 4)
-                errors[clockwise].append((end.truth.x - start.truth.x, end.truth.y - start.truth.y))
-                self.progress(f"UMBmark {label}: {'CW' if clockwise else 'CCW'} square {i + 1}/{runs}: "
-                              f"end error ({errors[clockwise][-1][0]:+.4f}, {errors[clockwise][-1][1]:+.4f}) m")
+                error = (end.truth.x - start.truth.x, end.truth.y - start.truth.y)
+                name = f"{label} {'CW' if clockwise else 'CCW'} square {i + 1}"
+                if self.checks["UMBmark squares"].clean(name, self._touched(start, end)):
+                    errors[clockwise].append(error)
+                self.progress(f"UMBmark {name}/{runs}: end error ({error[0]:+.4f}, {error[1]:+.4f}) m")
+        if not errors[True] or not errors[False]:
+            raise RuntimeError(f"every UMBmark square one way touched something: "
+                               f"{self.checks['UMBmark squares'].verdict()}")
         return umbmark(errors[True], errors[False], side, params.radius_left, params.radius_right, params.separation)
 
     def _drive_on_odometry(self, params: RobotParams, goals: list[Goal]) -> Snapshot:
@@ -188,6 +236,7 @@ class Calibration:
             self.driver.drive(-ROTATE_WHEEL_SPEED, ROTATE_WHEEL_SPEED,
                               (math.pi / 2) * separation / (2 * ROTATE_WHEEL_SPEED * radius), trace=trace)
             self.driver.drive(DRIVE_WHEEL_SPEED, DRIVE_WHEEL_SPEED, leg / (DRIVE_WHEEL_SPEED * radius), trace=trace)
+        self.checks["held-out lap"].clean("the lap", self._touched(trace[0], trace[-1]))
         self.progress("held-out path: one lap of the rectangle driven")
         return trace
 
@@ -212,14 +261,16 @@ class Calibration:
         held_out = {name: odometry_error(trace, p) for name, p in
                     (("nominal", nominal), ("seed", seed_params), ("least squares", ls_params),
                      ("umbmark", umb_params))}
+        contacts = {kind: check.verdict() for kind, check in self.checks.items()}
         params = _with(ls_params, k_f=k_f, k_r=k_r, date=datetime.now(UTC).isoformat(timespec="seconds"),
                        residuals={"rms_heading_rad": fit.rms_heading_residual,
                                   "rms_distance_m": fit.rms_distance_residual,
                                   "stderr_radius_left_m": fit.stderr_radius_left,
                                   "stderr_radius_right_m": fit.stderr_radius_right,
                                   "stderr_separation_m": fit.stderr_separation,
-                                  "held_out_end_error_m": held_out["least squares"][0]})
-        return Report(dx, dtheta, seed, seed_params, fit, before, after, umb_params, params, held_out)
+                                  "held_out_end_error_m": held_out["least squares"][0]},
+                       contacts=contacts)
+        return Report(dx, dtheta, seed, seed_params, fit, before, after, umb_params, params, held_out, contacts)
 
 
 def _with(params: RobotParams, **changes) -> RobotParams:
@@ -266,3 +317,6 @@ def print_report(r: Report) -> None:
         error, heading = r.held_out[name]
         print(f"{name:<15}{p.radius_left:>10.5f}{p.radius_right:>10.5f}{p.separation:>10.5f}"
               f"{error:>19.4f} m{heading:>8.4f} rad")
+    print("\ncontacts (anything but the ground touching the robot while it was measured):")
+    for kind, verdict in r.contacts.items():
+        print(f"  {kind}: {verdict}")

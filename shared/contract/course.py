@@ -34,6 +34,12 @@ BOXES: list[Box] = [
 ]
 
 
+# The worlds a sim can build: the seed's course around the boxes, and an open floor for
+# calibration, where nothing but the ground can touch the robot.
+WORLDS: dict[str, list[Box]] = {"boxes": BOXES, "open": []}
+DEFAULT_WORLD = "boxes"
+
+
 def leg_label(lap: int, leg: int) -> str:
     return f"lap {lap} leg {leg}"
 

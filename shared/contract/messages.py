@@ -46,6 +46,7 @@ class GroundTruth(Message):
     theta: float  # yaw, rad, wrapped to [-pi, pi]
     v: float  # forward speed along the robot's x axis, m/s
     omega: float  # yaw rate, rad/s
+    contacts: list[str] = []  # what touches the robot at this instant, the ground aside (e.g. "box_south")
 
 
 class WheelCommand(Message):
@@ -108,6 +109,7 @@ class SimInfo(Message):
     realtime_factor: float
     command_timeout_s: float
     nominal: NominalRobot
+    world: str  # "boxes" (the seed's course) or "open" (an empty floor)
     boxes: list[Box]
     course: list[tuple[float, float]]  # the corners of the seed's rectangle, CCW
     joints: list[str]

@@ -34,6 +34,7 @@ class RobotParams(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
     method: str = "nominal"
     date: str = ""
     residuals: dict[str, float] = {}
+    contacts: dict[str, str] = {}  # calibration drives -> "no contact", or what touched the robot
 
     @property
     def geometry(self) -> WheelGeometry:

@@ -34,6 +34,7 @@ class Segment:
     ticks: int
     start: Snapshot
     end: Snapshot
+    contacts: dict[str, int]  # what touched the robot during the drive -> first stamp, ns
 
 
 class LockstepWheelDriver:
@@ -55,6 +56,7 @@ class LockstepWheelDriver:
         self.joints: JointStates | None = None
         self.odom: Odometry | None = None
         self.control_period_ns: int | None = None
+        self._contacts: list[tuple[int, str]] = []  # (stamp, body) of every tick that touched something
 
     def _next(self, timeout: float | None = None) -> object:
         try:
@@ -68,6 +70,7 @@ class LockstepWheelDriver:
         """Keep the latest of each stream; return a clock only if it is a new tick."""
         if isinstance(event, GroundTruth):
             self.truth = event
+            self._contacts += [(event.stamp_ns, body) for body in event.contacts]
         elif isinstance(event, JointStates):
             self.joints = event
         elif isinstance(event, Odometry):
@@ -132,6 +135,15 @@ class LockstepWheelDriver:
                 trace.append(self.snapshot())
         return self.snapshot()
 
+    def contacts_between(self, start_ns: int, end_ns: int) -> dict[str, int]:
+        """What touched the robot in the ticks from `start_ns` to `end_ns` (both seen in a
+        snapshot, so every ground truth in between has arrived) -> the first stamp."""
+        touched: dict[str, int] = {}
+        for stamp, body in self._contacts:
+            if start_ns <= stamp <= end_ns:
+                touched.setdefault(body, stamp)
+        return touched
+
     def ticks_for(self, seconds: float) -> int:
         if self.control_period_ns is None:
             self.hold(1)  # two ticks seen: the control period is known
@@ -144,4 +156,4 @@ class LockstepWheelDriver:
         start = self.snapshot()
         self.hold(ticks, left, right, trace)
         end = self.hold(self.ticks_for(settle_s), trace=trace)
-        return Segment(left, right, ticks, start, end)
+        return Segment(left, right, ticks, start, end, self.contacts_between(start.stamp_ns, end.stamp_ns))

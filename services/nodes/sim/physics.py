@@ -42,7 +42,7 @@ pybullet = _import_pybullet_quietly()
 import pybullet_data  # noqa: E402  (after pybullet, which it belongs to)
 
 from services.nodes.sim.robot import TrueRobot  # noqa: E402
-from shared.contract.course import BOXES  # noqa: E402
+from shared.contract.course import DEFAULT_WORLD, WORLDS  # noqa: E402
 from shared.contract.messages import Box  # noqa: E402
 
 CHASSIS_SIZE = (0.30, 0.26, 0.08)  # m, x y z
@@ -100,9 +100,9 @@ def robot_urdf(robot: TrueRobot) -> str:
 
 
 class Physics:
-    """One PyBullet client with the ground, the boxes and the robot."""
+    """One PyBullet client with the ground, the world's boxes and the robot."""
 
-    def __init__(self, robot: TrueRobot, *, physics_hz: float, gui: bool = False):
+    def __init__(self, robot: TrueRobot, *, physics_hz: float, gui: bool = False, world: str = DEFAULT_WORLD):
         robot.validate()
         self.robot = robot
         self.dt = 1.0 / physics_hz
@@ -116,8 +116,8 @@ class Physics:
         )
         self._p.setGravity(0, 0, -9.81)
         self.plane = self._p.loadURDF("plane.urdf")
-        for box in BOXES:
-            self._add_box(box)
+        self.boxes = WORLDS[world]
+        self._box_names = {self._add_box(box): box.name for box in self.boxes}
         self._mean_radius = (robot.radius_left + robot.radius_right) / 2.0
         with tempfile.TemporaryDirectory() as tmp:
             urdf = Path(tmp) / "diffbot.urdf"
@@ -141,11 +141,11 @@ class Physics:
         self.set_wheel_rates(0.0, 0.0)
         self.settle()
 
-    def _add_box(self, box: Box) -> None:
+    def _add_box(self, box: Box) -> int:
         half = [s / 2.0 for s in box.size]
         shape = self._p.createCollisionShape(pybullet.GEOM_BOX, halfExtents=half)
         visual = self._p.createVisualShape(pybullet.GEOM_BOX, halfExtents=half, rgbaColor=(0.8, 0.55, 0.25, 1))
-        self._p.createMultiBody(0, shape, visual, basePosition=box.center)
+        return self._p.createMultiBody(0, shape, visual, basePosition=box.center)
 
     def settle(self, steps: int = 120) -> None:
         """Let the robot come to rest on its wheels and caster before time starts."""
@@ -176,6 +176,11 @@ class Physics:
         yaw = self._p.getEulerFromQuaternion(quat)[2]
         (vx, vy, _vz), (_wx, _wy, wz) = self._p.getBaseVelocity(self.body)
         return x, y, yaw, vx * math.cos(yaw) + vy * math.sin(yaw), wz
+
+    def contacts(self) -> list[str]:
+        """The names of what touches the robot now, the ground aside (sorted)."""
+        touching = {point[2] for point in self._p.getContactPoints(bodyA=self.body)} - {self.plane, self.body}
+        return sorted(self._box_names.get(body, f"body {body}") for body in touching)
 
     def place(self, x: float, y: float, theta: float) -> None:
         """Teleport the robot, at rest; wheel encoder angles keep their values."""

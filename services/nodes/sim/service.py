@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 from services.nodes.sim.physics import Physics
 from services.nodes.sim.robot import TrueRobot
-from shared.contract.course import BOXES, COURSE_CORNERS
+from shared.contract.course import COURSE_CORNERS, DEFAULT_WORLD, WORLDS
 from shared.contract.keys import Keys
 from shared.contract.messages import (
     Clock,
@@ -96,6 +96,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     defaults = Pacing()
     sim = parser.add_argument_group("simulation")
     sim.add_argument("--gui", action="store_true", help="open PyBullet's window (default: headless DIRECT)")
+    sim.add_argument("--world", choices=sorted(WORLDS), default=DEFAULT_WORLD,
+                     help="boxes: the seed's course around three boxes; open: an empty floor (calibration)")
     sim.add_argument("--physics-hz", type=float, default=defaults.physics_hz, help="physics step rate, Hz of sim time")
     sim.add_argument("--control-hz", type=float, default=defaults.control_hz,
                      help="publish/command rate, Hz of sim time; must divide --physics-hz")
@@ -127,7 +129,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"true robot: {exc}") from exc
     with ServiceContext(args, "sim", hub=True) as ctx:
         simulator = Simulator(ctx.bus, ctx.keys, ctx.stop, pacing,
-                              lambda: Physics(robot, physics_hz=pacing.physics_hz, gui=args.gui))
+                              lambda: Physics(robot, physics_hz=pacing.physics_hz, gui=args.gui, world=args.world),
+                              world=args.world)
         try:
             simulator.run()
         except LockstepStalled as exc:
@@ -140,9 +143,10 @@ def run(args: argparse.Namespace) -> int:
 
 class Simulator(Node):
     def __init__(self, bus: Bus, keys: Keys, stop: threading.Event, pacing: Pacing,
-                 new_physics: Callable[[], Physics]):
+                 new_physics: Callable[[], Physics], *, world: str = DEFAULT_WORLD):
         super().__init__("sim", bus, keys, stop)
         self.pacing = pacing
+        self.world = world
         self.new_physics = new_physics
         self.physics = new_physics()
         self.joint_names = list(self.physics.robot.joints)
@@ -266,7 +270,8 @@ class Simulator(Node):
         positions, velocities = self.physics.wheel_states()
         x, y, theta, v, omega = self.physics.pose()
         self.joint_pub.put(JointStates(stamp_ns=stamp, name=self.joint_names, position=positions, velocity=velocities))
-        self.truth_pub.put(GroundTruth(stamp_ns=stamp, x=x, y=y, theta=wrap_angle(theta), v=v, omega=omega))
+        self.truth_pub.put(GroundTruth(stamp_ns=stamp, x=x, y=y, theta=wrap_angle(theta), v=v, omega=omega,
+                                       contacts=self.physics.contacts()))
         # Receivers match these by stamp: Zenoh does not keep order across keys.
         self.clock_pub.put(Clock(stamp_ns=stamp, tick=self.tick))
 
@@ -282,7 +287,8 @@ class Simulator(Node):
             realtime_factor=p.realtime_factor,
             command_timeout_s=self.command_timeout_ns * 1e-9,
             nominal=NominalRobot(radius=NOMINAL_RADIUS, separation=NOMINAL_SEPARATION),
-            boxes=BOXES,
+            world=self.world,
+            boxes=self.physics.boxes,
             course=COURSE_CORNERS,
             joints=self.joint_names,
         )
