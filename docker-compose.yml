@@ -1,7 +1,8 @@
 # The mesh across containers: one Zenoh router, every service in client mode against it,
 # and a one-shot mission. Outputs land in ./runs/compose/ on the host.
-#   docker compose up --build            # runs the ten laps, then the mission exits
-#   docker compose down                  # stops the services (the recorder finalises its .rrd)
+#   docker compose up --build --exit-code-from mission   # the ten laps; everything stops after the mission
+#   WHEELMESH_LAPS=1 docker compose up --build --exit-code-from mission   # one lap
+#   docker compose down                  # removes the containers (the recorder finalises its .rrd)
 x-service: &service
   build: .
   image: wheelmesh:latest
@@ -47,5 +48,6 @@ services:
     <<: *service
     restart: "no"
     depends_on: [router, sim, odometry, controller, markers, recorder]
-    command: ["mission", "boxes", "--laps", "10", "--zenoh-mode", "client", "--connect", "tcp/router:7447",
+    command: ["mission", "boxes", "--laps", "${WHEELMESH_LAPS:-10}", "--zenoh-mode", "client",
+              "--connect", "tcp/router:7447",
               "--run-dir", "runs/compose"]

@@ -1,39 +1,42 @@
-"""docker-compose.yml, checked against the CLI and run without Docker.
-
-Docker does not run on our machines, so the compose topology runs here as processes:
-the router and every service in client mode against it, the one-shot mission included,
-with each command taken from docker-compose.yml (the endpoint and paths pointed at
-this test's port and directory, and one lap instead of ten).
-"""
+"""docker-compose.yml, checked against the CLI and run for real under a Docker engine of
+the test's own (tests/docker_engine.py): the README's compose commands, one lap."""
 
 from __future__ import annotations
 
 import json
-import signal
+import re
+import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
 import yaml
+from docker_engine import docker_engine
 
 from services.cli import build_parser
-from shared.mesh.supervision import ServiceProcess
 
-from conftest import REPO, free_port, wait_for
+from conftest import REPO
 
 COMPOSE = yaml.safe_load((REPO / "docker-compose.yml").read_text())
 SERVICES = COMPOSE["services"]
+VARIABLE = re.compile(r"\$\{(\w+):-([^}]*)\}")  # ${NAME:-default}, as compose interpolates it
+
+
+def interpolated(command: list[str], environment: dict[str, str] | None = None) -> list[str]:
+    environment = environment or {}
+    return [VARIABLE.sub(lambda m: environment.get(m.group(1), m.group(2)), arg) for arg in command]
 
 
 @pytest.mark.parametrize("name", sorted(SERVICES))
 def test_every_compose_command_is_a_valid_wheelmesh_command(name):
-    command = SERVICES[name]["command"]
+    command = interpolated(SERVICES[name]["command"])
     args = build_parser(command[0]).parse_args(command)  # exits (fails the test) on a bad flag
     assert args.command == command[0]
 
 
-def test_compose_has_a_router_every_service_and_a_one_shot_mission():
+def test_compose_has_a_router_every_service_and_a_one_shot_mission_of_settable_laps():
     assert {"router", "sim", "odometry", "controller", "markers", "recorder", "mission"} <= SERVICES.keys()
     assert SERVICES["mission"]["restart"] == "no"
     for name, service in SERVICES.items():
@@ -41,40 +44,59 @@ def test_compose_has_a_router_every_service_and_a_one_shot_mission():
         if name != "router":
             assert service["command"][service["command"].index("--zenoh-mode"):][:2] == ["--zenoh-mode", "client"]
             assert "./runs:/app/runs" in service["volumes"]
+    mission = SERVICES["mission"]["command"]
+    assert interpolated(mission)[mission.index("--laps") + 1] == "10"
+    assert interpolated(mission, {"WHEELMESH_LAPS": "3"})[mission.index("--laps") + 1] == "3"
 
 
-def localised(command: list[str], endpoint: str, run_dir: Path) -> list[str]:
-    out = []
-    for arg in command:
-        arg = arg.replace("tcp/router:7447", endpoint).replace("tcp/0.0.0.0:7447", endpoint)
-        arg = arg.replace("runs/compose", str(run_dir))
-        out.append(arg)
-    if out[0] == "mission":
-        out[out.index("--laps") + 1] = "1"
-    return out
+def compose_command(engine) -> list[str]:
+    """`docker compose` (v2) where the client has it, else `docker-compose` (v1)."""
+    return ["docker", "compose"] if engine.run("docker", "compose", "version").returncode == 0 else ["docker-compose"]
 
 
 @pytest.mark.integration
-def test_the_compose_topology_runs_one_lap_without_docker(tmp_path):
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    run_dir = tmp_path / "compose"
-    processes = {}
-    try:
-        for name in ("router", "sim", "odometry", "controller", "markers", "recorder"):
-            argv = localised(SERVICES[name]["command"], endpoint, run_dir)
-            processes[name] = ServiceProcess(name, argv, tmp_path / f"{name}.log")
-        mission = subprocess.run(
-            [sys.executable, "-m", "services.cli", *localised(SERVICES["mission"]["command"], endpoint, run_dir)],
-            cwd=REPO, capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL,
-        )
-        assert mission.returncode == 0, mission.stderr[-3000:]
-        summary = json.loads((run_dir / "summary.json").read_text())
-        assert summary["markers"] == 4 and len(summary["laps"]) == 1
-        assert all(p.alive() for p in processes.values())
-    finally:
-        statuses = {name: p.stop(signal.SIGINT, timeout=20) for name, p in reversed(processes.items())}
-    assert statuses == dict.fromkeys(statuses, 0), {n: processes[n].output[-2000:] for n in statuses}
-    wait_for(lambda: (run_dir / "mission.rrd").exists(), timeout=5)
+def test_docker_compose_up_runs_one_lap_and_everything_stops_cleanly(tmp_path_factory):
+    project = tmp_path_factory.mktemp("compose") / "wheelmesh"
+    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard"], cwd=REPO, capture_output=True,
+                           text=True, check=True).stdout.split()
+    for name in files:
+        if (REPO / name).is_file():
+            (project / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(REPO / name, project / name)
+    figures = {}
+    with docker_engine(tmp_path_factory.mktemp("docker")) as engine:
+        start = time.monotonic()
+        figures["base image"] = engine.ensure_image(project / "Dockerfile")
+        figures["base image s"] = time.monotonic() - start
+        compose = compose_command(engine)
+        try:
+            start = time.monotonic()  # the README's one-lap command
+            up = engine.run(*compose, "up", "--build", "--exit-code-from", "mission", cwd=project, timeout=900,
+                            env={"WHEELMESH_LAPS": "1"})
+            figures["up --build s"] = time.monotonic() - start
+            assert up.returncode == 0, (up.stdout + up.stderr)[-4000:]
+            ids = engine.run(*compose, "ps", "-q", cwd=project).stdout.split()
+            states = engine.run("docker", "inspect", "--format", "{{.Name}} {{.State.ExitCode}}", *ids).stdout
+        finally:
+            engine.run(*compose, "down", cwd=project, timeout=300)
+    print(f"docker compose ({' '.join(compose)}): {figures}")
+    exits = dict(line.split() for line in states.splitlines())
+    assert len(exits) == 7 and set(exits.values()) == {"0"}, exits  # --exit-code-from stopped the rest cleanly
+    run_dir = project / "runs" / "compose"
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["markers"] == 4 and len(summary["laps"]) == 1
+    assert summary["closure"]["odom_error_m"] < 0.002
+    labels = [json.loads(line)["label"] for line in (run_dir / "markers.jsonl").read_text().splitlines()]
+    assert labels == ["mission start", *(f"lap 1 leg {leg}" for leg in range(1, 5)), "mission end"]
     verify = subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(run_dir / "mission.rrd")],
                             capture_output=True, text=True, timeout=120)
     assert verify.returncode == 0, verify.stderr
+
+
+def test_the_readme_runs_the_commands_this_test_runs():
+    readme = (REPO / "README.md").read_text()
+    for command in ("docker compose up --build --exit-code-from mission",
+                    "WHEELMESH_LAPS=1 docker compose up --build --exit-code-from mission",
+                    "docker-compose up --build --exit-code-from mission", "docker compose down"):
+        assert command in readme, command
+    assert Path(REPO / "docker-compose.yml").read_text().count("${WHEELMESH_LAPS:-10}") == 1
