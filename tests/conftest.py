@@ -17,8 +17,19 @@ from pathlib import Path
 import pytest
 
 from shared.contract.keys import Keys
-from shared.contract.messages import ControllerStatus, GroundTruth, Odometry, ServiceStats
+from shared.contract.messages import (
+    ControllerStatus,
+    GroundTruth,
+    Odometry,
+    OdometryBatch,
+    ServiceStats,
+    SimInfo,
+    StateBatch,
+    odometry_rows,
+    state_rows,
+)
 from shared.mesh.bus import Bus
+from shared.mesh.lockstep import LockstepParticipant
 from shared.mesh.session import build_config, free_port, open_session
 from shared.mesh.supervision import ServiceProcess
 
@@ -53,6 +64,12 @@ class LocalMesh:
             self._bus = Bus(open_session(config))
         return self._bus
 
+    def let_time_run(self) -> None:
+        """Join the lockstep sim as a participant that promises it all sim time, so time
+        runs even with no other participant (odometry, markers and the recorder are none)."""
+        self.bus.request_when_answering(self.keys.sim_info, None, SimInfo, timeout=30)
+        LockstepParticipant(self.bus, self.keys, "test-clock").promise(10**18)
+
     def wait_until_answering(self, *services: str, timeout: float = 30.0) -> None:
         """Until each service answers its `<service>/stats` (it is subscribed and serving)."""
         for service in services:
@@ -75,7 +92,7 @@ def mesh(tmp_path: Path) -> Iterator[LocalMesh]:
 
 
 class Tap:
-    """A passive subscriber keeping every odometry and ground-truth message by stamp."""
+    """A passive subscriber keeping every odometry and ground-truth row by stamp."""
 
     def __init__(self, endpoint: str):
         self.bus = Bus(open_session(build_config(connect=[endpoint])))
@@ -83,8 +100,10 @@ class Tap:
         self.odom: dict[int, Odometry] = {}
         self.truth: dict[int, GroundTruth] = {}
         self.status: ControllerStatus | None = None
-        self.bus.subscribe(self.keys.odom, Odometry, lambda m: self.odom.__setitem__(m.stamp_ns, m))
-        self.bus.subscribe(self.keys.ground_truth, GroundTruth, lambda m: self.truth.__setitem__(m.stamp_ns, m))
+        self.bus.subscribe(self.keys.odom_batch, OdometryBatch,
+                           lambda batch: self.odom.update((m.stamp_ns, m) for m in odometry_rows(batch)))
+        self.bus.subscribe(self.keys.state, StateBatch,
+                           lambda batch: self.truth.update((t.stamp_ns, t) for _c, _j, t in state_rows(batch)))
         self.bus.subscribe(self.keys.controller_status, ControllerStatus, lambda m: setattr(self, "status", m))
 
     def close(self):

@@ -20,7 +20,7 @@ import msgspec
 import zenoh
 
 from shared.contract.messages import ErrorReply, Message
-from shared.mesh.bus import Bus, QueryEvent, RawSample, RequestError, encode
+from shared.mesh.bus import Bus, Keyed, QueryEvent, RawSample, RequestError, encode
 
 
 class FakePublisher:
@@ -94,6 +94,17 @@ class FakeBus(Bus):
             message = self.decode(RawSample(sample_key, payload), decoder)
             if message is not None:
                 handler(message)
+
+        self._subscribers.append((zenoh.KeyExpr(key), deliver))
+        return deliver
+
+    def subscribe_keyed(self, key: str, message_type: type[Message], inbox: queue.SimpleQueue) -> Any:
+        decoder = msgspec.msgpack.Decoder(message_type)
+
+        def deliver(sample_key: str, payload: bytes) -> None:
+            message = self.decode(RawSample(sample_key, payload), decoder)
+            if message is not None:
+                inbox.put(Keyed(sample_key, message))
 
         self._subscribers.append((zenoh.KeyExpr(key), deliver))
         return deliver

@@ -81,9 +81,13 @@ def test_a_bad_goal_gets_an_error_and_nothing_is_queued(mesh: LocalMesh):
 
 
 def test_killing_the_controller_mid_drive_lets_the_command_timeout_stop_the_robot(mesh: LocalMesh):
+    """Closed loop, so the controller's promises reach one control period ahead: the sim
+    waits for the next one, the dead controller's token goes, and the command in force
+    runs into the timeout. (An open-loop promise covers a whole drive; the sim keeps it.)"""
     mesh.start_sim("--command-timeout", "0.5")
-    mesh.start("odometry")  # stays a lockstep participant, so time goes on
-    controller = mesh.start("controller")
+    mesh.let_time_run()  # time goes on without the controller
+    mesh.start("odometry")
+    controller = mesh.start("controller", "--mode", "closed-loop")
     mesh.wait_until_answering("controller", "odometry")
     truths: list[GroundTruth] = []
     mesh.bus.subscribe(mesh.keys.ground_truth, GroundTruth, truths.append)
@@ -100,6 +104,7 @@ def test_killing_the_controller_mid_drive_lets_the_command_timeout_stop_the_robo
 def test_markers_survive_a_restart_of_the_markers_service(mesh: LocalMesh, tmp_path):
     markers_file = tmp_path / "markers.jsonl"
     mesh.start_sim()
+    mesh.let_time_run()
     mesh.start("odometry")
     markers = mesh.start("markers", "--file", str(markers_file))
     mesh.wait_until_answering("markers", "odometry")

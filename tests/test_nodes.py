@@ -6,10 +6,9 @@ from __future__ import annotations
 
 import threading
 
-import msgspec
 import pytest
 
-from services.nodes.controller import ControllerService
+from services.nodes.controller import OPEN_LOOP_LOOKAHEAD_TICKS, ControllerService
 from services.nodes.markers import MarkerService
 from services.nodes.odometry import OdometryService
 from services.nodes.sim.physics import Physics
@@ -17,51 +16,82 @@ from services.nodes.sim.robot import TrueRobot
 from services.nodes.sim.service import Pacing, Simulator
 from shared.contract.keys import Keys
 from shared.contract.messages import (
-    Clock,
+    CommandSegment,
     Goal,
     GoalsReply,
     GoalsRequest,
-    GroundTruth,
-    JointStates,
+    Horizon,
     Marker,
     MarkRequest,
+    NominalRobot,
     Odometry,
+    OdometryBatch,
     ResetRequest,
-    TickAck,
+    SimInfo,
+    StateBatch,
     WheelCommand,
 )
 from shared.contract.params import RobotParams
-from shared.core.barrier import COMMAND_DUE
 from shared.core.goal_executor import CLOSED_LOOP, GoalExecutor
+from shared.core.timebase import Timebase
 
 from fakes import FakeBus
 
 KEYS = Keys()
-PERIOD_NS = 16_666_666  # 60 Hz
+TIMEBASE = Timebase()
 JOINTS = ["left_wheel_joint", "right_wheel_joint"]
+
+
+def stamp(tick: int) -> int:
+    return TIMEBASE.tick_stamp_ns(tick)
+
+
+def state(ticks: list[int], *, wheels: list[tuple[float, float]] | None = None,
+          poses: list[tuple[float, float, float]] | None = None) -> StateBatch:
+    n = len(ticks)
+    wheels = wheels or [(0.0, 0.0)] * n
+    poses = poses or [(0.0, 0.0, 0.0)] * n
+    return StateBatch(
+        stamp_ns=[stamp(t) for t in ticks], tick=ticks, joints=JOINTS,
+        left_position=[w[0] for w in wheels], right_position=[w[1] for w in wheels],
+        left_velocity=[0.0] * n, right_velocity=[0.0] * n,
+        x=[p[0] for p in poses], y=[p[1] for p in poses], theta=[p[2] for p in poses],
+        v=[0.0] * n, omega=[0.0] * n, command_left=[0.0] * n, command_right=[0.0] * n, contacts=[[]] * n)
+
+
+def odometry(ticks: list[int], x: float = 0.0) -> OdometryBatch:
+    n = len(ticks)
+    return OdometryBatch(stamp_ns=[stamp(t) for t in ticks], x=[x] * n, y=[0.0] * n, theta=[0.0] * n,
+                         v=[0.0] * n, omega=[0.0] * n, distance=[0.0] * n)
 
 
 @pytest.fixture
 def bus() -> FakeBus:
-    return FakeBus()
-
-
-def joint_states(stamp_ns: int, left: float, right: float) -> JointStates:
-    return JointStates(stamp_ns=stamp_ns, name=JOINTS, position=[left, right], velocity=[0.0, 0.0])
+    fake = FakeBus()
+    fake.responders[KEYS.sim_info] = lambda _request: SimInfo(
+        robot="diffbot", physics_hz=TIMEBASE.physics_hz, control_hz=TIMEBASE.control_hz, pacing="lockstep",
+        realtime_factor=0.0, command_timeout_s=0.5, nominal=NominalRobot(radius=0.05, separation=0.32),
+        world="boxes", boxes=[], course=[], joints=JOINTS)
+    return fake
 
 
 # -- controller --------------------------------------------------------------------------
 
 
-def controller(bus: FakeBus, mode: str = "open-loop") -> ControllerService:
+def controller(bus: FakeBus, mode: str = "open-loop", control_period: int = 6) -> ControllerService:
     executor = GoalExecutor(RobotParams().geometry, mode=mode)
-    return ControllerService(bus, KEYS, threading.Event(), executor)
+    return ControllerService(bus, KEYS, threading.Event(), executor, control_period=control_period)
 
 
-def tick(node: ControllerService, bus: FakeBus, k: int) -> None:
-    bus.put(KEYS.clock, Clock(stamp_ns=k * PERIOD_NS, tick=k))
+def sim_at(node: ControllerService, bus: FakeBus, *ticks: int) -> None:
+    """The sim publishes the state of `ticks` (one batch), the controller handles it."""
+    bus.put(KEYS.state, state(list(ticks)))
     node.handle_pending()
     node.after_event()
+
+
+def promises(bus: FakeBus) -> list[Horizon]:
+    return bus.published[KEYS.lockstep_horizon("controller")]
 
 
 def test_controller_refuses_a_bad_batch_whole_and_queues_a_good_one(bus):
@@ -76,87 +106,105 @@ def test_controller_refuses_a_bad_batch_whole_and_queues_a_good_one(bus):
     assert (reply.accepted, reply.goals_total) == (1, 1)
 
 
-def test_controller_drives_a_timed_goal_for_whole_ticks_then_marks_it(bus):
+def test_an_idle_controller_promises_one_tick_at_a_time(bus):
+    node = controller(bus)
+    for tick in range(3):
+        sim_at(node, bus, tick)
+    assert [(p.until_ns, [(c.start_ns, c.left, c.right) for c in p.commands]) for p in promises(bus)] == \
+        [(stamp(t + 1), [(stamp(t), 0.0, 0.0)]) for t in range(3)]
+
+
+def test_open_loop_promises_a_whole_timed_goal_at_once_and_marks_it_when_the_sim_gets_there(bus):
     node = controller(bus)
     marks: list[MarkRequest] = []
     bus.responders[KEYS.markers_mark] = lambda request: (marks.append(request), Marker(
         index=0, stamp_ns=request.stamp_ns, label=request.label, odom=None, truth=None))[1]
     bus.query(KEYS.controller_goals, GoalsRequest(goals=[Goal(x=0.15, y=0.0, label="leg")]))
     node.handle_pending()
-    for k in range(70):
-        tick(node, bus, k)
-    # 0.15 m at 3 rad/s x 0.05 m = 1 s = 60 ticks, then stop; one command per tick, stamped.
-    commands = bus.published[KEYS.cmd_wheels]
-    assert [(round(c.left, 9), round(c.right, 9)) for c in commands] == [(3.0, 3.0)] * 60 + [(0.0, 0.0)] * 10
-    assert [c.stamp_ns for c in commands] == [k * PERIOD_NS for k in range(70)]
-    acks = bus.published[KEYS.lockstep_ack("controller")]
-    assert [(a.stamp_ns, a.commanded) for a in acks] == [(k * PERIOD_NS, True) for k in range(70)]
-    assert [(m.stamp_ns, m.label) for m in marks] == [(60 * PERIOD_NS, "leg")]
+    sim_at(node, bus, 0)
+    # 0.15 m at 3 rad/s x 0.05 m = 1 s = 60 ticks, then stop: one promise, two segments.
+    (promise,) = promises(bus)
+    assert promise.until_ns == stamp(61)
+    assert [(c.start_ns, round(c.left, 9), round(c.right, 9)) for c in promise.commands] == \
+        [(stamp(0), 3.0, 3.0), (stamp(60), 0.0, 0.0)]
+    sim_at(node, bus, *range(1, 31))
+    assert marks == [] and len(promises(bus)) == 1  # the drive ends at tick 60: nothing is due yet
+    sim_at(node, bus, *range(31, 62))  # the sim waits at tick 61, the first one not promised
+    assert [(m.stamp_ns, m.label) for m in marks] == [(stamp(60), "leg")]
+    assert len(promises(bus)) == 2 and promises(bus)[-1].until_ns == stamp(62)  # idle again: tick by tick
 
 
-def test_controller_answers_a_repeated_tick_again_and_ignores_an_old_one(bus):
+def test_an_open_loop_promise_reaches_at_most_the_lookahead(bus):
     node = controller(bus)
-    for k in range(3):
-        tick(node, bus, k)
-    tick(node, bus, 2)  # the sim repeats the tick it is waiting on
-    tick(node, bus, 1)  # an old tick: nothing
-    assert [c.stamp_ns for c in bus.published[KEYS.cmd_wheels]] == [0, PERIOD_NS, 2 * PERIOD_NS, 2 * PERIOD_NS]
-    assert [a.stamp_ns for a in bus.published[KEYS.lockstep_ack("controller")]][-2:] == [2 * PERIOD_NS] * 2
+    bus.query(KEYS.controller_goals, GoalsRequest(goals=[Goal(x=100.0, y=0.0)]))  # 11 minutes of driving
+    node.handle_pending()
+    sim_at(node, bus, 0)
+    assert promises(bus)[0].until_ns == stamp(OPEN_LOOP_LOOKAHEAD_TICKS)
 
 
-def test_closed_loop_controller_acts_on_the_previous_ticks_odometry_and_recovers_a_lost_one(bus):
-    node = controller(bus, CLOSED_LOOP)
+def test_the_controller_sends_its_promise_again_when_the_sim_repeats_a_tick(bus):
+    node = controller(bus)
+    sim_at(node, bus, 0)
+    sim_at(node, bus, 0)  # the sim still waits on tick 0's successor: it published tick 0 again
+    assert [p.until_ns for p in promises(bus)] == [stamp(1), stamp(1)]
+
+
+def test_closed_loop_plans_each_period_on_the_odometry_one_period_before(bus):
+    node = controller(bus, CLOSED_LOOP, control_period=6)
     bus.query(KEYS.controller_goals, GoalsRequest(goals=[Goal(x=1.0, y=0.0)]))
     node.handle_pending()
-    odom = Odometry(stamp_ns=0, x=0.0, y=0.0, theta=0.0, quaternion=(0.0, 0.0, 0.0, 1.0), v=0.0, omega=0.0)
-    bus.put(KEYS.odom, odom)
-    tick(node, bus, 0)
-    assert bus.last(KEYS.cmd_wheels).left > 0  # drives on the pose it has
-    # Tick 1 needs tick 0's odometry, which the bus lost: the controller asks odom/pose.
-    bus.responders[KEYS.odom_pose] = lambda _request: msgspec.structs.replace(odom, stamp_ns=0)
-    node.odom = None
-    node.recent_odom.clear()
-    tick(node, bus, 1)
-    assert len(bus.requests[KEYS.odom_pose]) == 1
-    assert bus.last(KEYS.cmd_wheels).stamp_ns == PERIOD_NS
+    bus.put(KEYS.odom_batch, odometry(list(range(0, 7))))
+    sim_at(node, bus, 0)
+    first = promises(bus)[-1]
+    assert first.until_ns == stamp(6) and first.commands[0].left > 0  # a whole period, driving
+    sim_at(node, bus, *range(1, 7))
+    assert promises(bus)[-1].until_ns == stamp(12)  # planned on odometry of tick 6 - 6 = 0
+    sim_at(node, bus, *range(7, 13))
+    assert promises(bus)[-1].until_ns == stamp(18)  # tick 12's plan used tick 6's odometry
+    sim_at(node, bus, *range(13, 19))
+    assert promises(bus)[-1].until_ns == stamp(18)  # tick 18 needs tick 12's odometry: not there yet
+    bus.put(KEYS.odom_batch, odometry(list(range(7, 19))))
+    node.handle_pending()
+    node.after_event()
+    assert promises(bus)[-1].until_ns == stamp(24)
 
 
 # -- odometry ----------------------------------------------------------------------------
 
 
-def test_odometry_integrates_encoders_acks_every_sample_and_resets_at_the_next_one(bus):
+def test_odometry_answers_each_batch_with_its_rows_and_resets_from_a_stamp_on(bus):
     node = OdometryService(bus, KEYS, threading.Event(), RobotParams())
     early = bus.query(KEYS.odom_pose)
     node.handle_pending()
-    assert early.error == "no joint_states received yet"
-    bus.put(KEYS.joint_states, joint_states(0, 0.0, 0.0))  # the baseline
-    bus.put(KEYS.joint_states, joint_states(PERIOD_NS, 2.0, 2.0))  # 2 rad x 0.05 m
+    assert early.error == "no state received yet"
+    bus.put(KEYS.state, state([0, 1], wheels=[(0.0, 0.0), (2.0, 2.0)]))  # baseline, then 2 rad x 0.05 m
     node.handle_pending()
-    assert bus.last(KEYS.odom).x == pytest.approx(0.1)
+    out = bus.last(KEYS.odom_batch)
+    assert out.stamp_ns == [stamp(0), stamp(1)] and out.x == pytest.approx([0.0, 0.1])
+    assert bus.last(KEYS.odom).x == pytest.approx(0.1)  # the newest row, also per tick
     assert bus.last(KEYS.tf_odom_base_link).translation == pytest.approx((0.1, 0.0, 0.0))
-    reset = bus.query(KEYS.odom_reset, ResetRequest(x=1.0, y=2.0, theta=0.5))
+    bus.put(KEYS.state, state([1], wheels=[(2.0, 2.0)]))  # tick 1 published again: nothing new
+    node.handle_pending()
+    assert len(bus.published[KEYS.odom_batch]) == 1
+    reset = bus.query(KEYS.odom_reset, ResetRequest(x=1.0, y=2.0, theta=0.5, after_stamp_ns=stamp(3)))
     node.handle_pending()
     assert (reset.answer(Odometry).x, reset.answer(Odometry).y) == (1.0, 2.0)
-    bus.put(KEYS.joint_states, joint_states(2 * PERIOD_NS, 5.0, 5.0))  # the new baseline: no jump
-    bus.put(KEYS.joint_states, joint_states(3 * PERIOD_NS, 6.0, 6.0))  # 0.05 m along 0.5 rad
+    # Tick 3 (from before the reset, arriving late) is ignored; tick 4 is the new baseline.
+    bus.put(KEYS.state, state([2, 3, 4, 5], wheels=[(3.0, 3.0), (4.0, 4.0), (5.0, 5.0), (6.0, 6.0)]))
     node.handle_pending()
-    pose = bus.query(KEYS.odom_pose)
-    node.handle_pending()
-    latest = pose.answer(Odometry)
-    assert (latest.x, latest.y) == pytest.approx((1.0 + 0.05 * 0.8775825619, 2.0 + 0.05 * 0.4794255386))
-    assert [a.stamp_ns for a in bus.published[KEYS.lockstep_ack("odometry")]] == [k * PERIOD_NS for k in range(4)]
+    out = bus.last(KEYS.odom_batch)
+    assert out.stamp_ns == [stamp(4), stamp(5)]
+    assert (out.x[-1], out.y[-1]) == pytest.approx((1.0 + 0.05 * 0.8775825619, 2.0 + 0.05 * 0.4794255386))
 
 
-def test_odometry_counts_and_skips_bad_samples_but_still_acks_them(bus):
-    node = OdometryService(bus, KEYS, threading.Event(), RobotParams())
-    bus.put(KEYS.joint_states, JointStates(stamp_ns=0, name=["caster"], position=[0.0], velocity=[0.0]))
-    bus.put(KEYS.joint_states, joint_states(PERIOD_NS, float("nan"), 0.0))
-    bus.put_bytes(KEYS.joint_states, b"\x93junk")
+def test_odometry_counts_and_skips_bad_rows(bus):
+    OdometryService(bus, KEYS, threading.Event(), RobotParams())
+    node = OdometryService(FakeBus(), KEYS, threading.Event(), RobotParams())
+    node.bus.put(KEYS.state, state([0, 1], wheels=[(0.0, 0.0), (float("nan"), 0.0)]))
+    node.bus.put_bytes(KEYS.state, b"\x93junk")
     node.handle_pending()
-    assert KEYS.odom not in bus.published
-    assert len(bus.published[KEYS.lockstep_ack("odometry")]) == 2
-    assert bus.malformed == {"joint_states (missing wheel joints)": 1, "joint_states (non-finite)": 1,
-                             KEYS.joint_states: 1}
+    assert node.bus.last(KEYS.odom_batch).stamp_ns == [stamp(0)]
+    assert node.bus.malformed == {"state (non-finite wheel position)": 1, KEYS.state: 1}
 
 
 # -- markers -----------------------------------------------------------------------------
@@ -165,13 +213,12 @@ def test_odometry_counts_and_skips_bad_samples_but_still_acks_them(bus):
 def test_a_mark_waits_for_both_poses_of_its_stamp_then_is_on_disk_before_the_reply(bus, tmp_path):
     path = tmp_path / "markers.jsonl"
     node = MarkerService(bus, KEYS, threading.Event(), path, [])
-    first = bus.query(KEYS.markers_mark, MarkRequest(stamp_ns=5 * PERIOD_NS, label="corner"))
+    first = bus.query(KEYS.markers_mark, MarkRequest(stamp_ns=stamp(5), label="corner"))
     node.handle_pending()
     node.after_event()
     assert not first.dropped and path.read_text() == ""  # no pose of that instant yet
-    bus.put(KEYS.odom, Odometry(stamp_ns=5 * PERIOD_NS, x=1.0, y=0.0, theta=0.0, quaternion=(0, 0, 0, 1),
-                                v=0.0, omega=0.0))
-    bus.put(KEYS.ground_truth, GroundTruth(stamp_ns=5 * PERIOD_NS, x=1.001, y=0.0, theta=0.0, v=0.0, omega=0.0))
+    bus.put(KEYS.odom_batch, odometry([4, 5], x=1.0))
+    bus.put(KEYS.state, state([4, 5], poses=[(0.9, 0.0, 0.0), (1.001, 0.0, 0.0)]))
     node.handle_pending()
     node.after_event()
     marker = first.answer(Marker)
@@ -181,13 +228,13 @@ def test_a_mark_waits_for_both_poses_of_its_stamp_then_is_on_disk_before_the_rep
     latest = bus.query(KEYS.markers_mark, MarkRequest(label="again"))  # default: the latest stamp
     node.handle_pending()
     node.after_event()
-    assert (latest.answer(Marker).index, latest.answer(Marker).stamp_ns) == (1, 5 * PERIOD_NS)
+    assert (latest.answer(Marker).index, latest.answer(Marker).stamp_ns) == (1, stamp(5))
 
 
 def test_a_pending_mark_is_recorded_when_the_service_stops(bus, tmp_path):
     node = MarkerService(bus, KEYS, threading.Event(), tmp_path / "markers.jsonl", [])
-    bus.put(KEYS.odom, Odometry(stamp_ns=0, x=0.5, y=0.0, theta=0.0, quaternion=(0, 0, 0, 1), v=0.0, omega=0.0))
-    pending = bus.query(KEYS.markers_mark, MarkRequest(stamp_ns=PERIOD_NS, label="last"))
+    bus.put(KEYS.odom_batch, odometry([0], x=0.5))
+    pending = bus.query(KEYS.markers_mark, MarkRequest(stamp_ns=stamp(1), label="last"))
     node.handle_pending()
     node.on_stop()
     marker = pending.answer(Marker)
@@ -199,28 +246,52 @@ def test_a_pending_mark_is_recorded_when_the_service_stops(bus, tmp_path):
 
 @pytest.fixture
 def sim(bus):
-    pacing = Pacing(lockstep=True, command_timeout_s=0.5)
+    pacing = Pacing(lockstep=True, command_timeout_s=0.5, batch_ticks=30)
     simulator = Simulator(bus, KEYS, threading.Event(), pacing, lambda: Physics(TrueRobot(), physics_hz=240.0))
     yield simulator
     simulator.physics.close()
 
 
-def test_the_barrier_waits_for_each_participant_and_the_command_it_announced(bus, sim):
+def run_to_the_promise(sim: Simulator, max_ticks: int = 1000) -> None:
+    """What the sim's loop does in lockstep: step while every promise covers the tick."""
+    for _ in range(max_ticks):
+        sim.handle_pending()
+        if sim.barrier.empty or sim.barrier.waiting_for(sim.stamp_ns):
+            sim.flush()
+            return
+        sim.advance()
+    raise AssertionError("the promise was never reached")
+
+
+def test_the_sim_steps_to_the_smallest_promise_and_never_past_it(bus, sim):
     bus.set_token(KEYS.lockstep_participant("controller"), True)
-    bus.set_token(KEYS.lockstep_participant("odometry"), True)
+    bus.set_token(KEYS.lockstep_participant("driver"), True)
     sim.handle_pending()
-    stamp = sim.stamp_ns
-    assert sim.barrier.waiting_for(stamp, sim.command_stamp_ns) == ["controller", "odometry"]
-    bus.put(KEYS.lockstep_ack("odometry"), TickAck(stamp_ns=stamp, participant="odometry"))
-    bus.put(KEYS.lockstep_ack("controller"), TickAck(stamp_ns=stamp, participant="controller", commanded=True))
-    sim.handle_pending()
-    assert sim.barrier.waiting_for(stamp, sim.command_stamp_ns) == [COMMAND_DUE]  # the ack overtook it
-    bus.put(KEYS.cmd_wheels, WheelCommand(left=1.0, right=1.0, stamp_ns=stamp))
-    sim.handle_pending()
-    assert sim.barrier.waiting_for(stamp, sim.command_stamp_ns) == []
-    bus.set_token(KEYS.lockstep_participant("odometry"), False)
-    sim.handle_pending()
-    assert list(sim.barrier.acked) == ["controller"]
+    assert sim.barrier.waiting_for(sim.stamp_ns) == ["controller", "driver"]
+    bus.put(KEYS.lockstep_horizon("controller"), Horizon(until_ns=stamp(100)))
+    bus.put(KEYS.lockstep_horizon("driver"), Horizon(until_ns=stamp(40) + 1))
+    run_to_the_promise(sim)
+    assert sim.tick == 41  # ticks 0..40 stepped: the driver's promise covered tick 40
+    batches = bus.published[KEYS.state]
+    # tick 0 for the newcomers, full batches, and the rest before waiting
+    assert [len(b.tick) for b in batches] == [1, 1, 30, 11]
+    assert batches[-1].tick[-1] == 41
+    bus.put(KEYS.lockstep_horizon("stranger"), Horizon(until_ns=stamp(10**6)))  # not a participant
+    bus.set_token(KEYS.lockstep_participant("driver"), False)
+    run_to_the_promise(sim)
+    assert sim.tick == 100
+
+
+def test_the_sim_applies_the_promised_rates_by_stamp(bus, sim):
+    bus.set_token(KEYS.lockstep_participant("controller"), True)
+    bus.put(KEYS.lockstep_horizon("controller"), Horizon(until_ns=stamp(60), commands=[
+        CommandSegment(start_ns=stamp(0), left=3.0, right=3.0),
+        CommandSegment(start_ns=stamp(30), left=0.0, right=0.0)]))
+    run_to_the_promise(sim)
+    rows = [row for batch in bus.published[KEYS.state] for row in zip(batch.tick, batch.command_left, strict=True)]
+    # each row carries the rates of the step that ended at it
+    assert dict(rows)[30] == 3.0 and dict(rows)[31] == 0.0 and dict(rows)[60] == 0.0
+    assert bus.published[KEYS.state][-1].x[-1] > 0.07  # 0.5 s at 0.15 m/s
 
 
 def test_the_sim_stops_the_wheels_after_the_command_timeout_and_ignores_a_stale_command(bus, sim):
@@ -228,15 +299,17 @@ def test_the_sim_stops_the_wheels_after_the_command_timeout_and_ignores_a_stale_
     sim.handle_pending()
     for _ in range(30):  # 0.5 s of sim time: still commanded
         sim.advance()
+    sim.flush()
     assert bus.last(KEYS.ground_truth).v > 0.1
     bus.put(KEYS.cmd_wheels, WheelCommand(left=-3.0, right=-3.0, stamp_ns=0))  # unstamped: accepted
     bus.put(KEYS.cmd_wheels, WheelCommand(left=3.0, right=3.0, stamp_ns=sim.stamp_ns))
-    bus.put(KEYS.cmd_wheels, WheelCommand(left=9.0, right=9.0, stamp_ns=sim.stamp_ns - PERIOD_NS))  # stale
+    bus.put(KEYS.cmd_wheels, WheelCommand(left=9.0, right=9.0, stamp_ns=sim.stamp_ns - stamp(1)))  # stale
     sim.handle_pending()
     assert (sim.command.left, sim.command.right) == (3.0, 3.0)
     for _ in range(60):  # no command for 1 s: stopped after 0.5 s
         sim.advance()
+    sim.flush()
     assert (sim.command.left, sim.command.right) == (0.0, 0.0)
     assert abs(bus.last(KEYS.ground_truth).v) < 0.005
-    ticks = [c.tick for c in bus.published[KEYS.clock]]
-    assert ticks == list(range(1, 91))  # one state per tick advanced
+    ticks = [tick for batch in bus.published[KEYS.state] for tick in batch.tick]
+    assert ticks == list(range(91))  # one row per tick, in batches of at most 30

@@ -17,7 +17,17 @@ import pyarrow
 import pytest
 import rerun.chunk as rc
 
-from shared.contract.messages import GroundTruth, Marker, MarkRequest, Odometry, ServiceStats
+from shared.contract.messages import (
+    GroundTruth,
+    Marker,
+    MarkRequest,
+    Odometry,
+    OdometryBatch,
+    ServiceStats,
+    StateBatch,
+    odometry_rows,
+    state_rows,
+)
 from shared.mesh.bus import RequestError
 from shared.mesh.wheel_driver import LockstepWheelDriver
 
@@ -67,9 +77,10 @@ def test_recording_holds_every_sample_and_the_last_pose_and_verifies(mesh: Local
     recorder = mesh.start("recorder", "--save", str(rrd))
     mesh.wait_until_answering("recorder")
     odoms: list[Odometry] = []
-    truths: list[GroundTruth] = []
-    mesh.bus.subscribe(mesh.keys.odom, Odometry, odoms.append)
-    mesh.bus.subscribe(mesh.keys.ground_truth, GroundTruth, truths.append)
+    truths: dict[int, GroundTruth] = {}  # by stamp: the sim publishes a tick again when it waits long
+    mesh.bus.subscribe(mesh.keys.odom_batch, OdometryBatch, lambda batch: odoms.extend(odometry_rows(batch)))
+    mesh.bus.subscribe(mesh.keys.state, StateBatch,
+                       lambda batch: truths.update((t.stamp_ns, t) for _c, _j, t in state_rows(batch)))
     driver = LockstepWheelDriver(mesh.bus, mesh.keys, timeout=20.0, with_odometry=True)
     mesh.start("odometry")
     driver.start()
@@ -83,18 +94,18 @@ def test_recording_holds_every_sample_and_the_last_pose_and_verifies(mesh: Local
     mesh.services["odometry"].stop(signal.SIGTERM)
     mesh.bus.close()
     mesh._bus = None
-    stats = wait_for(lambda: _caught_up(mesh), timeout=20, what="the recorder to catch up")
+    wait_for(lambda: _caught_up(mesh), timeout=20, what="the recorder to catch up")
     assert recorder.stop(signal.SIGTERM) == 0
     assert verify(rrd).returncode == 0
     rows = rows_per_entity(rrd)
     for entity in ("/world/boxes", "/world/course", "/world/ground", "/world/markers",
                    "/plots/error/position_m", "/plots/wheels/left/commanded", "/plots/wheels/left/measured"):
         assert rows[entity] > 0, entity
-    # One trajectory sample per message received, and the same instants the test saw.
-    assert rows["/world/trajectory/estimated"] == rows["/world/robot/estimated"] == stats.received[mesh.keys.odom]
-    assert rows["/world/trajectory/true"] == rows["/world/robot/true"] == stats.received[mesh.keys.ground_truth]
-    assert set(stamps_of(rrd, "/world/trajectory/estimated")) == {m.stamp_ns for m in odoms}
-    assert set(stamps_of(rrd, "/world/trajectory/true")) >= {m.stamp_ns for m in truths}
+    # One trajectory sample per row of the batches, at exactly the instants the test saw.
+    assert rows["/world/trajectory/estimated"] == rows["/world/robot/estimated"] == len(odoms) > 300
+    assert rows["/world/trajectory/true"] == rows["/world/robot/true"] == len(truths)
+    assert sorted(stamps_of(rrd, "/world/trajectory/estimated")) == sorted(m.stamp_ns for m in odoms)
+    assert sorted(stamps_of(rrd, "/world/trajectory/true")) == sorted(truths)
     assert end.odom.stamp_ns == max(m.stamp_ns for m in odoms)
     assert last_translation(rrd, "/world/robot/estimated") == pytest.approx([end.odom.x, end.odom.y, 0.0], abs=1e-6)
     assert rows["/world/markers"] == 1 and mark.label == "here"
@@ -115,12 +126,13 @@ def _caught_up(mesh: LocalMesh) -> ServiceStats | None:
 
 def test_a_recording_stopped_with_sigterm_mid_stream_verifies(mesh: LocalMesh, tmp_path: Path):
     rrd = tmp_path / "live.rrd"
-    mesh.start_sim()
-    mesh.start("odometry")  # the sim runs freely at the odometry's pace
+    mesh.start_sim("--realtime-factor", "20")
+    mesh.start("odometry")
     recorder = mesh.start("recorder", "--save", str(rrd))
-    mesh.wait_until_answering("recorder")
+    mesh.wait_until_answering("recorder", "odometry")
+    mesh.let_time_run()
     wait_for(lambda: mesh.bus.request(mesh.keys.stats("recorder"), None, ServiceStats)
-             .received.get(mesh.keys.odom, 0) > 500, timeout=30, what="data flowing")
+             .received.get(mesh.keys.odom_batch, 0) > 500, timeout=30, what="data flowing")
     assert recorder.stop(signal.SIGTERM) == 0
     result = verify(rrd)
     assert result.returncode == 0, result.stderr

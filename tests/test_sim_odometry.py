@@ -18,8 +18,9 @@ import msgspec
 import pytest
 import zenoh
 
-from shared.contract.messages import GroundTruth, ServiceStats, SimInfo
+from shared.contract.messages import GroundTruth, ServiceStats, SimInfo, StateBatch
 from shared.core.kinematics import wrap_angle
+from shared.core.timebase import Timebase
 from shared.mesh.lockstep import LockstepParticipant
 from shared.mesh.wheel_driver import LockstepWheelDriver
 
@@ -83,12 +84,12 @@ def test_odometry_tracks_ground_truth_over_mixed_motion(mesh: LocalMesh):
 def test_command_timeout_stops_the_wheels(mesh: LocalMesh):
     mesh.start_sim("--command-timeout", "0.5")
     driver = driver_for(mesh)
-    driver.command(3.0, 3.0)  # one command, then only acknowledgements
+    driver.command(3.0, 3.0)  # one command, then only promises without commands
     driver.next_tick()
     moving = driver.snapshot()
     assert min(moving.joints.velocity) > 0.5
     for _ in range(60):  # 1 s of sim time without a command
-        driver.lockstep.ack(driver.clock.stamp_ns)
+        driver.lockstep.promise(driver.clock.stamp_ns + 1)
         driver.next_tick()
     stopped = driver.snapshot()
     assert max(abs(v) for v in stopped.joints.velocity) < 0.05
@@ -113,8 +114,8 @@ def test_garbage_on_the_command_key_is_counted_and_the_sim_keeps_running(mesh: L
 
 
 def test_a_plain_zenoh_client_reads_the_wire_format_without_this_project(mesh: LocalMesh):
-    mesh.start_sim()
-    mesh.start("odometry")  # the only lockstep participant: the sim runs at its pace
+    mesh.start("sim", "--realtime-factor", "5", hub=True)  # as by hand: real-time pacing, every tick published
+    mesh.start("odometry")
     seen: dict[str, dict] = {}
     config = zenoh.Config()
     config.insert_json5("connect/endpoints", f'["{mesh.endpoint}"]')
@@ -124,8 +125,9 @@ def test_a_plain_zenoh_client_reads_the_wire_format_without_this_project(mesh: L
             "wheelmesh/diffbot/**",
             lambda sample: seen.__setitem__(str(sample.key_expr), msgspec.msgpack.decode(sample.payload.to_bytes())),
         )
-        wait_for(lambda: {"wheelmesh/diffbot/odom", "wheelmesh/diffbot/ground_truth",
-                          "wheelmesh/diffbot/joint_states"} <= seen.keys(), timeout=20, what="all streams")
+        wait_for(lambda: {"wheelmesh/diffbot/odom", "wheelmesh/diffbot/ground_truth", "wheelmesh/diffbot/joint_states",
+                          "wheelmesh/diffbot/state", "wheelmesh/diffbot/odom/batch"} <= seen.keys(),
+                 timeout=20, what="all streams")
         subscriber.undeclare()
     assert {"stamp_ns", "x", "y", "theta", "v", "omega"} <= seen["wheelmesh/diffbot/odom"].keys()
     assert {"stamp_ns", "x", "y", "theta", "v", "omega"} <= seen["wheelmesh/diffbot/ground_truth"].keys()
@@ -133,6 +135,9 @@ def test_a_plain_zenoh_client_reads_the_wire_format_without_this_project(mesh: L
     assert joints["name"] == ["left_wheel_joint", "right_wheel_joint"]
     assert len(joints["position"]) == len(joints["velocity"]) == 2
     assert isinstance(joints["stamp_ns"], int)
+    state, odom_batch = seen["wheelmesh/diffbot/state"], seen["wheelmesh/diffbot/odom/batch"]
+    assert len(state["stamp_ns"]) == len(state["x"]) == len(state["left_position"]) >= 1
+    assert {"stamp_ns", "x", "y", "theta", "v", "omega", "distance"} <= odom_batch.keys()
 
 
 def test_sim_info_describes_the_world(mesh: LocalMesh):
@@ -146,14 +151,16 @@ def test_sim_info_describes_the_world(mesh: LocalMesh):
     assert info.nominal.radius == 0.05 and info.nominal.separation == 0.32
 
 
-def test_sim_and_odometry_stop_cleanly_on_sigterm(mesh: LocalMesh):
+def test_sim_odometry_and_controller_stop_cleanly_on_sigterm(mesh: LocalMesh):
     sim = mesh.start_sim()
     odometry = mesh.start("odometry")
-    wait_for(lambda: "lockstep participant joined: odometry" in sim.output, timeout=20, what="odometry to join")
-    assert odometry.stop(signal.SIGTERM) == 0
-    wait_for(lambda: "participant left: odometry" in sim.output, timeout=10, what="odometry to leave")
+    controller = mesh.start("controller")
+    wait_for(lambda: "lockstep participant joined: controller" in sim.output, timeout=20, what="controller to join")
+    mesh.wait_until_answering("odometry")
+    assert controller.stop(signal.SIGTERM) == 0 and odometry.stop(signal.SIGTERM) == 0
+    wait_for(lambda: "participant left: controller" in sim.output, timeout=10, what="controller to leave")
     assert sim.stop(signal.SIGTERM) == 0
-    assert "session closed" in sim.output and "session closed" in odometry.output
+    assert all("session closed" in service.output for service in (sim, odometry, controller))
 
 
 def test_a_participant_that_stops_answering_stops_the_sim_naming_it(mesh: LocalMesh):
@@ -178,4 +185,22 @@ def test_services_started_before_the_simulator_join_its_lockstep(mesh: LocalMesh
     clocks: list[int] = []
     mesh.bus.subscribe(mesh.keys.ground_truth, GroundTruth, lambda m: clocks.append(m.stamp_ns))
     wait_for(lambda: clocks and clocks[-1] > 2_000_000_000, timeout=30, what="2 s of sim time")
-    assert "participant joined: controller" in sim.output and "participant joined: odometry" in sim.output
+    assert "participant joined: controller" in sim.output  # odometry is no participant: it needs no future
+    mesh.wait_until_answering("odometry")
+
+
+def test_the_sim_never_steps_past_a_promise(mesh: LocalMesh):
+    mesh.start_sim()
+    mesh.bus.request_when_answering(mesh.keys.sim_info, None, SimInfo, timeout=30)
+    ticks: list[int] = []
+    mesh.bus.subscribe(mesh.keys.state, StateBatch, lambda batch: ticks.extend(batch.tick))
+    participant = LockstepParticipant(mesh.bus, mesh.keys, "careful")
+    timebase = Timebase()
+    participant.promise(timebase.tick_stamp_ns(100) + 1)  # ticks 0..100 may be stepped, no more
+    wait_for(lambda: ticks and ticks[-1] == 101, timeout=20, what="the sim to reach the promise")
+    time.sleep(0.5)
+    assert max(ticks) == 101  # waiting at tick 101: the first one not promised
+    participant.promise(timebase.tick_stamp_ns(250) + 1)
+    wait_for(lambda: ticks[-1] == 251, timeout=20, what="the next promise")
+    time.sleep(0.5)
+    assert max(ticks) == 251 and sorted(set(ticks)) == list(range(252))  # every tick once, in batches

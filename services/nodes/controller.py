@@ -1,12 +1,17 @@
-"""`wheelmesh controller`: goals in; wheel commands every tick out.
+"""`wheelmesh controller`: goals in; wheel rates for the coming ticks out, as promises.
 
-On every sim tick (the `clock`) it asks the GoalExecutor (shared/core/goal_executor.py)
-for the wheel rates of the coming control period, publishes them on `cmd/wheels` stamped
-with the tick, publishes `controller/status` (on change, else twice a sim second), and
-acknowledges the tick for lockstep. Time is sim time from the clock, never the wall
-clock. In closed loop it acts on the odometry of the previous tick (one control period
-of latency). After each FORWARD it calls `markers/mark`, as the seed's controller called
-`/mark_position`. Goals arrive on the queryable `controller/goals`.
+It follows the sim's time in the `state` batches and asks the GoalExecutor
+(shared/core/goal_executor.py) for the wheel rates of the ticks ahead, then publishes
+them as stamped segments with a lockstep promise (`@lockstep/horizon/controller`): the
+sim steps freely up to the promise and looks the rates up by stamp. How far it promises:
+- open loop (the seed's timed actions): whole actions, up to OPEN_LOOP_LOOKAHEAD_TICKS,
+  since nothing it will learn changes them;
+- closed loop: one control period (`--control-period` ticks), computed from the odometry
+  at the start of the previous period (one period of latency, as on a real robot);
+- idle: one tick at a time, so a goal starts at its stamp whatever the timing.
+What it decides ahead it reports when the sim gets there: `controller/status` (on
+change, else twice a sim second) and, after each FORWARD, a `markers/mark` request, as
+the seed's controller called `/mark_position`. Goals arrive on `controller/goals`.
 """
 
 from __future__ import annotations
@@ -14,21 +19,27 @@ from __future__ import annotations
 import argparse
 import threading
 import time
+from collections import deque
 
 from shared.contract.keys import Keys
 from shared.contract.messages import (
-    Clock,
+    CommandSegment,
     ControllerStatus,
     GoalsReply,
     GoalsRequest,
     Marker,
     MarkRequest,
     Odometry,
-    WheelCommand,
+    OdometryBatch,
+    SimInfo,
+    StateBatch,
+    odometry_rows,
 )
 from shared.contract.params import ParamsError, load_params
-from shared.core.goal_executor import CLOSED_LOOP, MODES, OPEN_LOOP, Finished, GoalExecutor
+from shared.core.goal_executor import CLOSED_LOOP, MODES, OPEN_LOOP, GoalExecutor
+from shared.core.history import StampedHistory
 from shared.core.inverse_kinematics import DRIVE_WHEEL_SPEED, ROTATE_WHEEL_SPEED, GoalError, validate_goal
+from shared.core.timebase import Timebase
 from shared.mesh.bus import BadRequest, Bus, RequestError
 from shared.mesh.lockstep import LockstepParticipant, latest_odometry
 from shared.mesh.service import ConfigError, Node, ServiceContext, add_service_arguments
@@ -36,8 +47,10 @@ from shared.mesh.service import ConfigError, Node, ServiceContext, add_service_a
 MAX_GOALS_PER_REQUEST = 10_000
 ODOM_RECOVER_AFTER_S = 0.5  # wall s: then ask odometry for its latest pose
 ODOM_GIVE_UP_AFTER_S = 10.0  # wall s: then act on the latest pose we have
-RECENT_ODOM = 8  # odometry messages kept by stamp
+RECENT_ODOM = 600  # odometry rows kept by stamp (10 s at 60 Hz)
 STATUS_PERIOD_NS = 500_000_000  # sim time between status messages when nothing changes
+OPEN_LOOP_LOOKAHEAD_TICKS = 600  # the furthest an open-loop promise reaches (10 s at 60 Hz)
+DEFAULT_CONTROL_PERIOD_TICKS = 6  # closed loop: 10 Hz over 60 Hz state; see the README's Performance section
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -49,6 +62,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--drive-wheel-speed", type=float, default=DRIVE_WHEEL_SPEED, help="rad/s")
     parser.add_argument("--rotate-wheel-speed", type=float, default=ROTATE_WHEEL_SPEED, help="rad/s")
     parser.add_argument("--no-markers", action="store_true", help="do not call markers/mark after each FORWARD")
+    parser.add_argument("--control-period", type=int, default=DEFAULT_CONTROL_PERIOD_TICKS, metavar="TICKS",
+                        help="closed loop: ticks per control period, also its latency (default "
+                             f"{DEFAULT_CONTROL_PERIOD_TICKS}; 1: every tick, on the previous tick's odometry)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -59,108 +75,149 @@ def run(args: argparse.Namespace) -> int:
     for flag in ("drive_wheel_speed", "rotate_wheel_speed"):
         if not 0 < getattr(args, flag) <= 50:
             raise ConfigError(f"--{flag.replace('_', '-')} must be in (0, 50] rad/s")
+    if not 1 <= args.control_period <= 600:
+        raise ConfigError("--control-period must be between 1 and 600 ticks")
     executor = GoalExecutor(params.geometry, k_f=params.k_f, k_r=params.k_r, mode=args.control_mode,
                             drive_wheel_speed=args.drive_wheel_speed, rotate_wheel_speed=args.rotate_wheel_speed)
     with ServiceContext(args, "controller") as ctx:
-        ControllerService(ctx.bus, ctx.keys, ctx.stop, executor, mark=not args.no_markers).run()
+        ControllerService(ctx.bus, ctx.keys, ctx.stop, executor, mark=not args.no_markers,
+                          control_period=args.control_period).run()
     return 0
 
 
 class ControllerService(Node):
-    def __init__(self, bus: Bus, keys: Keys, stop: threading.Event, executor: GoalExecutor, *, mark: bool = True):
+    def __init__(self, bus: Bus, keys: Keys, stop: threading.Event, executor: GoalExecutor, *, mark: bool = True,
+                 control_period: int = DEFAULT_CONTROL_PERIOD_TICKS):
         super().__init__("controller", bus, keys, stop)
         self.executor = executor
         self.mark = mark
-        self.last_tick = -1
-        self.pending_tick: Clock | None = None
+        self.control_period = control_period
+        self.timebase: Timebase | None = None  # from sim/info, with the first batch
+        self.sim_tick = -1  # the newest tick the sim has published
+        self.sim_stamp_ns = -1
+        self.next_tick: int | None = None  # the first tick not promised yet
+        self.odom: StampedHistory[Odometry] = StampedHistory(RECENT_ODOM)
+        self.newest_odom: Odometry | None = None
+        self.waiting_since: float | None = None  # wall time a closed-loop plan began to wait for odometry
+        self.recovered = False
+        self.reports: deque[tuple[int, object]] = deque()  # (stamp, ControllerStatus | Finished) not yet due
         self.last_status_state: tuple | None = None
         self.last_status_ns = 0
-        self.odom: Odometry | None = None  # the newest
-        self.recent_odom: dict[int, Odometry] = {}  # by stamp, the last few ticks
-        self.previous_stamp: int | None = None
         self.status_pub = bus.publisher(keys.controller_status)
-        self.subscribe(keys.clock, Clock, self._on_clock)
-        self.subscribe(keys.odom, Odometry, self._on_odometry)
+        self.subscribe(keys.state, StateBatch, self._on_state)
+        self.subscribe(keys.odom_batch, OdometryBatch, self._on_odometry)
         self.serve(keys.controller_goals, GoalsRequest, self._on_goals)
         self.serve_stats()
-        self.lockstep = LockstepParticipant(bus, keys, "controller", commands=True)
-        self.log.info("mode %s, k_f %.5f, k_r %.5f", executor.mode, executor.k_f, executor.k_r)
+        self.lockstep = LockstepParticipant(bus, keys, "controller")
+        self.log.info("mode %s, k_f %.5f, k_r %.5f%s", executor.mode, executor.k_f, executor.k_r,
+                      f", control period {control_period} tick(s)" if executor.mode == CLOSED_LOOP else "")
+
+    # -- what the sim and the odometry say ---------------------------------------------------
+
+    def _on_state(self, batch: StateBatch) -> None:
+        if self.timebase is None:
+            info = self.bus.request(self.keys.sim_info, None, SimInfo, timeout=5.0)
+            self.timebase = Timebase(info.physics_hz, info.control_hz)
+        if batch.tick[-1] <= self.sim_tick:
+            self.lockstep.answer_repeat()  # the sim publishes a tick again while it waits on it
+            return
+        self.sim_tick, self.sim_stamp_ns = batch.tick[-1], batch.stamp_ns[-1]
+        if self.next_tick is None:
+            self.next_tick = self.sim_tick  # the first tick we may still decide
+        while self.reports and self.reports[0][0] <= self.sim_stamp_ns:
+            self._report(self.reports.popleft()[1])
+
+    def _on_odometry(self, batch: OdometryBatch) -> None:
+        for odom in odometry_rows(batch):
+            self.odom.add(odom.stamp_ns, odom)
+            if self.newest_odom is None or odom.stamp_ns >= self.newest_odom.stamp_ns:
+                self.newest_odom = odom
 
     def after_event(self) -> None:
-        if self.pending_tick is not None:
-            clock, self.pending_tick = self.pending_tick, None
-            self._on_tick(clock)
+        while self.next_tick is not None and self.next_tick <= self.sim_tick and self._plan():
+            pass
 
-    def _on_clock(self, clock: Clock) -> None:
-        # A repeat is for a late joiner, not for us. Outside lockstep, if we fall behind,
-        # only the newest tick is worth a command.
-        if clock.tick > self.last_tick:
-            self.last_tick = clock.tick
-            self.pending_tick = clock
-        else:
-            self.lockstep.answer_repeat(clock.stamp_ns)
+    # -- deciding ahead ----------------------------------------------------------------------
 
-    def _on_odometry(self, odom: Odometry) -> None:
-        self.recent_odom[odom.stamp_ns] = odom
-        if len(self.recent_odom) > RECENT_ODOM:
-            del self.recent_odom[min(self.recent_odom)]
-        if self.odom is None or odom.stamp_ns >= self.odom.stamp_ns:
-            self.odom = odom
-
-    def _on_tick(self, clock: Clock) -> None:
-        pose = None
+    def _plan(self) -> bool:
+        """Decide and promise the ticks from `next_tick` on; False if it must wait."""
+        start = self.next_tick
         if self.executor.mode == CLOSED_LOOP:
-            # The odometry of the previous tick: one control period of latency, as on a
-            # real robot, and odometry and controller work on a tick side by side.
-            odom = self.odom if self.previous_stamp is None else self._odometry_at(self.previous_stamp)
-            pose = None if odom is None else (odom.x, odom.y, odom.theta)
-        self.previous_stamp = clock.stamp_ns
-        if pose is None and self.executor.mode == CLOSED_LOOP and not self.executor.idle:
-            left, right, finished = 0.0, 0.0, []  # no odometry yet: hold still
+            found, pose = self._pose_for(start)
+            if not found:
+                return False
+            planned = self._step(start, pose)
+            ticks = 1 if self.executor.idle else self.control_period
+            segments = [planned]
         else:
-            left, right, finished = self.executor.step(clock.stamp_ns, pose)
-        self.lockstep.command(WheelCommand(left=left, right=right, stamp_ns=clock.stamp_ns))
-        self._publish_status(clock.stamp_ns, left, right)
-        for event in finished:
-            self._on_finished(event)
-        self.lockstep.ack(clock.stamp_ns, commanded=True)
+            segments, ticks = [], 0
+            while True:
+                rates = self._step(start + ticks, None)
+                if not segments or rates[1:] != segments[-1][1:]:
+                    segments.append(rates)
+                ticks += 1
+                if self.executor.idle or ticks >= OPEN_LOOP_LOOKAHEAD_TICKS:
+                    break
+        self.next_tick = start + ticks
+        self.lockstep.promise(self.timebase.tick_stamp_ns(self.next_tick),
+                              [CommandSegment(start_ns=s, left=left, right=right) for s, left, right in segments])
+        return True
 
-    def _publish_status(self, stamp_ns: int, left: float, right: float) -> None:
-        """On every change of state, and every STATUS_PERIOD_NS of sim time in between
-        (the wheel commands themselves are on `cmd/wheels` every tick)."""
+    def _step(self, tick: int, pose: tuple[float, float, float] | None) -> tuple[int, float, float]:
+        """The executor's rates from `tick` on, its reports queued for when the sim gets there."""
+        stamp = self.timebase.tick_stamp_ns(tick)
+        left, right, finished = self.executor.step(stamp, pose)
         e = self.executor
         state = (e.queue_length, e.current, e.goals_done, e.goals_total)
-        if state == self.last_status_state and stamp_ns - self.last_status_ns < STATUS_PERIOD_NS:
+        if state != self.last_status_state or stamp - self.last_status_ns >= STATUS_PERIOD_NS:
+            self.last_status_state, self.last_status_ns = state, stamp
+            self.reports.append((stamp, ControllerStatus(
+                stamp_ns=stamp, mode=e.mode, queue_length=e.queue_length, current_action=e.current,
+                goals_done=e.goals_done, goals_total=e.goals_total, actions_done=e.actions_done,
+                left=left, right=right)))
+        self.reports.extend((event.stamp_ns, event) for event in finished)
+        return stamp, left, right
+
+    def _pose_for(self, tick: int) -> tuple[bool, tuple[float, float, float] | None]:
+        """Closed loop: (found, the odometry pose one control period before `tick`):
+        exactly that row, so that a lockstep run is deterministic. Not found while it is
+        still on its way; an idle executor needs none."""
+        stamp = self.timebase.tick_stamp_ns(tick - self.control_period)
+        odom = self.odom.values.get(stamp)
+        if odom is None and self.newest_odom is not None and self.newest_odom.stamp_ns > stamp:
+            odom = self.odom.at_or_before(stamp) or self.newest_odom  # that row will not come: we joined later
+        if odom is None and self.executor.idle:
+            odom = self.newest_odom
+            return True, None if odom is None else (odom.x, odom.y, odom.theta)
+        if odom is None:
+            odom = self._recover(stamp)
+            if odom is None:
+                return False, None
+        self.waiting_since, self.recovered = None, False
+        return True, (odom.x, odom.y, odom.theta)
+
+    def _recover(self, stamp: int) -> Odometry | None:
+        """A missing odometry row: after a while ask for the latest (a batch published as a
+        link came up can miss us), in the end act on the latest we have."""
+        now = time.monotonic()
+        self.waiting_since = self.waiting_since or now
+        waited = now - self.waiting_since
+        if waited > ODOM_GIVE_UP_AFTER_S:
+            self.log.warning("no odometry for sim time %.3f s: acting on the latest", stamp * 1e-9)
+            return self.newest_odom
+        if waited > ODOM_RECOVER_AFTER_S and not self.recovered:
+            self.recovered = True
+            odom = latest_odometry(self.bus, self.keys)
+            if odom is not None and odom.stamp_ns >= stamp:
+                return odom
+        return None
+
+    # -- reporting when the sim gets there ---------------------------------------------------
+
+    def _report(self, event: object) -> None:
+        if isinstance(event, ControllerStatus):
+            self.status_pub.put(event)
             return
-        self.last_status_state, self.last_status_ns = state, stamp_ns
-        self.status_pub.put(ControllerStatus(
-            stamp_ns=stamp_ns, mode=e.mode, queue_length=e.queue_length, current_action=e.current,
-            goals_done=e.goals_done, goals_total=e.goals_total, actions_done=e.actions_done,
-            left=left, right=right,
-        ))
-
-    def _odometry_at(self, stamp_ns: int) -> Odometry | None:
-        """The odometry of the tick at `stamp_ns`, waiting for it (it comes from another
-        process); exactly that one, so that a lockstep run is deterministic."""
-        start = time.monotonic()
-        recovered = False
-        while stamp_ns not in self.recent_odom:
-            if self.odom is not None and self.odom.stamp_ns > stamp_ns:
-                return self.odom  # that tick's odometry will not come (it joined later)
-            waited = time.monotonic() - start
-            if waited > ODOM_GIVE_UP_AFTER_S or self.stop.is_set():
-                self.log.warning("no odometry for sim time %.3f s: acting on the latest", stamp_ns * 1e-9)
-                return self.odom
-            if waited > ODOM_RECOVER_AFTER_S and not recovered:
-                recovered = True
-                odom = latest_odometry(self.bus, self.keys)
-                if odom is not None:
-                    self._on_odometry(odom)
-                continue
-            self.handle_next(0.05)
-        return self.recent_odom[stamp_ns]
-
-    def _on_finished(self, event: Finished) -> None:
         self.log.info("%s done (goal %d%s) at %.3f s", event.kind, event.goal_index,
                       f", {event.label}" if event.label else "", event.stamp_ns * 1e-9)
         if event.kind == "FORWARD" and self.mark:

@@ -1,6 +1,7 @@
 """`wheelmesh markers`: the seed's `mark_position` service, keeping every marker.
 
-`markers/mark` records the odometry and ground-truth poses at the requested sim time
+It keeps the recent true poses (from the sim's `state` batches) and odometry poses (from
+`odom/batch`) by stamp. `markers/mark` records the odometry and ground-truth poses at the requested sim time
 (default: the latest) with an optional label, appends it to a JSON-lines file, flushes
 and fsyncs before replying, and announces it on `markers/added`. `markers` replies with
 all of them. Restarted, it reloads its file, so nothing is lost.
@@ -19,7 +20,7 @@ from pathlib import Path
 import msgspec
 
 from shared.contract.keys import Keys
-from shared.contract.messages import GroundTruth, Marker, MarkerList, MarkRequest, Odometry, Pose2D
+from shared.contract.messages import Marker, MarkerList, MarkRequest, OdometryBatch, Pose2D, StateBatch
 from shared.core.history import StampedHistory
 from shared.mesh.bus import BadRequest, Bus, QueryEvent
 from shared.mesh.service import ConfigError, Node, ServiceContext, add_service_arguments
@@ -73,13 +74,17 @@ class MarkerService(Node):
         path.parent.mkdir(parents=True, exist_ok=True)
         self.file = path.open("ab")
         self.added_pub = bus.publisher(keys.marker_added)
-        self.subscribe(keys.odom, Odometry, lambda m: self.odom.add(m.stamp_ns, Pose2D(x=m.x, y=m.y, theta=m.theta)))
-        self.subscribe(keys.ground_truth, GroundTruth,
-                       lambda m: self.truth.add(m.stamp_ns, Pose2D(x=m.x, y=m.y, theta=m.theta)))
+        self.subscribe(keys.odom_batch, OdometryBatch, lambda batch: self._add_poses(self.odom, batch))
+        self.subscribe(keys.state, StateBatch, lambda batch: self._add_poses(self.truth, batch))
         self.serve(keys.markers_mark, MarkRequest, self._on_mark, deferred=True)
         self.serve(keys.markers, None, lambda _request: MarkerList(markers=self.markers))
         self.serve_stats()
         self.log.info("%d marker(s) loaded from %s", len(markers), path)
+
+    @staticmethod
+    def _add_poses(history: StampedHistory[Pose2D], batch: StateBatch | OdometryBatch) -> None:
+        for stamp, x, y, theta in zip(batch.stamp_ns, batch.x, batch.y, batch.theta, strict=True):
+            history.add(stamp, Pose2D(x=x, y=y, theta=theta))
 
     def after_event(self) -> None:
         self._complete_pending()

@@ -1,9 +1,12 @@
 """`wheelmesh odometry`: wheel encoder positions in, pose + twist + odom->base_link out.
 
-Integrates each `joint_states` sample on the exact arc (shared/core/kinematics.py) with
-the believed geometry (nominal, or `--params calibration.toml`), publishes `odom` and
-`tf/odom/base_link` for every sample, then acknowledges the tick for lockstep.
-Queryables: `odom/reset` (to zero or a given pose) and `odom/pose` (the latest).
+Integrates each row of the sim's `state` batches on the exact arc
+(shared/core/kinematics.py) with the believed geometry (nominal, or `--params
+calibration.toml`) and answers each batch with one `odom/batch` of the same rows, the
+newest also on `odom` and `tf/odom/base_link`. It needs nothing from the sim's future, so
+it is no lockstep participant: a passive consumer (congestion control BLOCK gives the
+back-pressure). Queryables: `odom/reset` (to zero or a given pose, from a given stamp on)
+and `odom/pose` (the latest).
 """
 
 from __future__ import annotations
@@ -13,11 +16,10 @@ import math
 import threading
 
 from shared.contract.keys import Keys
-from shared.contract.messages import JointStates, Odometry, ResetRequest, Transform, yaw_to_quaternion
+from shared.contract.messages import Odometry, OdometryBatch, ResetRequest, StateBatch, Transform, yaw_to_quaternion
 from shared.contract.params import ParamsError, RobotParams, load_params
 from shared.core.kinematics import ArcOdometry
 from shared.mesh.bus import BadRequest, Bus
-from shared.mesh.lockstep import LockstepParticipant
 from shared.mesh.service import ConfigError, Node, ServiceContext, add_service_arguments
 
 JOINTS = ("left_wheel_joint", "right_wheel_joint")
@@ -44,49 +46,47 @@ class OdometryService(Node):
         super().__init__("odometry", bus, keys, stop)
         self.odometry = ArcOdometry(params.geometry)
         self.latest: Odometry | None = None
-        self.last_stamp_ns = 0
-        self._joint_index: dict[tuple[str, ...], tuple[int, int]] = {}
+        self.last_stamp_ns = -1  # the newest row integrated (or skipped by a reset)
         self.odom_pub = bus.publisher(keys.odom)
+        self.batch_pub = bus.publisher(keys.odom_batch)
         self.tf_pub = bus.publisher(keys.tf_odom_base_link)
-        self.subscribe(keys.joint_states, JointStates, self._on_joint_states)
+        self.subscribe(keys.state, StateBatch, self._on_state)
         self.serve(keys.odom_reset, ResetRequest, self._reset)
         self.serve(keys.odom_pose, None, self._pose)
         self.serve_stats()
-        self.lockstep = LockstepParticipant(bus, keys, "odometry")
         g = params.geometry
         self.log.info("geometry: radius_left %.5f m, radius_right %.5f m, separation %.5f m (%s)",
                       g.radius_left, g.radius_right, g.separation, params.method)
 
-    def _wheel_positions(self, message: JointStates) -> tuple[float, float] | None:
-        names = tuple(message.name)
-        index = self._joint_index.get(names)
-        if index is None:
-            if not all(joint in names for joint in JOINTS) or len(message.position) != len(names):
-                self.bus.count_malformed("joint_states (missing wheel joints)",
-                                         f"joint_states without both {JOINTS} and matching positions")
-                return None
-            index = self._joint_index[names] = (names.index(JOINTS[0]), names.index(JOINTS[1]))
-        left, right = message.position[index[0]], message.position[index[1]]
-        if not (math.isfinite(left) and math.isfinite(right)):
-            self.bus.count_malformed("joint_states (non-finite)", f"wheel positions ({left}, {right})")
-            return None
-        return left, right
+    def _on_state(self, batch: StateBatch) -> None:
+        if batch.joints[:2] != list(JOINTS):
+            self.bus.count_malformed("state (wheel joints)", f"joints {batch.joints}, expected {JOINTS}")
+            return
+        out = OdometryBatch(stamp_ns=[], x=[], y=[], theta=[], v=[], omega=[], distance=[])
+        o = self.odometry
+        for i, stamp in enumerate(batch.stamp_ns):
+            if stamp <= self.last_stamp_ns:
+                continue  # a row we have (published again), or from before a reset's stamp
+            left, right = batch.left_position[i], batch.right_position[i]
+            if not (math.isfinite(left) and math.isfinite(right)):
+                self.bus.count_malformed("state (non-finite wheel position)", f"({left}, {right}) at {stamp}")
+                continue
+            self.last_stamp_ns = stamp
+            o.update(stamp, left, right)
+            for column, value in ((out.stamp_ns, stamp), (out.x, o.x), (out.y, o.y), (out.theta, o.heading),
+                                  (out.v, o.v), (out.omega, o.omega), (out.distance, o.distance)):
+                column.append(value)
+        if out.stamp_ns:
+            self.batch_pub.put(out)
+            self._publish_latest(out.stamp_ns[-1])
 
-    def _on_joint_states(self, message: JointStates) -> None:
-        wheels = self._wheel_positions(message)
-        if wheels is not None:
-            self.odometry.update(message.stamp_ns, *wheels)
-            self._publish(message.stamp_ns)
-        self.lockstep.ack(message.stamp_ns)
-
-    def _publish(self, stamp_ns: int) -> None:
+    def _publish_latest(self, stamp_ns: int) -> None:
         o = self.odometry
         quaternion = yaw_to_quaternion(o.theta)
         self.latest = Odometry(
             stamp_ns=stamp_ns, x=o.x, y=o.y, theta=o.heading, quaternion=quaternion,
             v=o.v, omega=o.omega, distance=o.distance,
         )
-        self.last_stamp_ns = stamp_ns
         self.odom_pub.put(self.latest)
         self.tf_pub.put(Transform(
             stamp_ns=stamp_ns, parent_frame="odom", child_frame="base_link",
@@ -97,11 +97,15 @@ class OdometryService(Node):
         if not all(math.isfinite(value) for value in (request.x, request.y, request.theta)):
             raise BadRequest(f"reset pose must be finite, got ({request.x}, {request.y}, {request.theta})")
         self.odometry.reset(request.x, request.y, request.theta)
-        self.log.info("odometry reset to (%.3f, %.3f, %.3f)", request.x, request.y, request.theta)
-        self._publish(self.last_stamp_ns)
+        if request.after_stamp_ns is not None:
+            # From this stamp on, whatever is still on its way from before: deterministic.
+            self.last_stamp_ns = max(self.last_stamp_ns, request.after_stamp_ns)
+        self.log.info("odometry reset to (%.3f, %.3f, %.3f)%s", request.x, request.y, request.theta,
+                      "" if request.after_stamp_ns is None else f" after {request.after_stamp_ns * 1e-9:.3f} s")
+        self._publish_latest(max(self.last_stamp_ns, 0))
         return self.latest
 
     def _pose(self, _request: None) -> Odometry:
         if self.latest is None:
-            raise BadRequest("no joint_states received yet")
+            raise BadRequest("no state received yet")
         return self.latest

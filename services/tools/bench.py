@@ -1,16 +1,19 @@
 """`wheelmesh bench`: where wheelmesh stands, measured side by side in one run.
 
 1. Mesh overhead: wall time of N laps through the full mesh in lockstep (every service
-   of `wheelmesh demo`, recorder included) against an in-process loop that steps the
-   same world with the same controller and the same odometry math for the same number
-   of physics steps (services/nodes/sim/bare_loop.py, a process of its own).
-2. Messaging: throughput and latency of the typed publish/subscribe (shared/mesh/bus.py, a
-   joint-state message) against bare zenoh-python with raw bytes of the same size.
+   of `wheelmesh demo`, recorder included), open and closed loop, against an in-process
+   loop that steps the same world with the same controller (same control period and
+   latency) and the same odometry math for the same number of physics steps
+   (services/nodes/sim/bare_loop.py, a process of its own); the CPU each service used
+   per tick, from /proc, so the next bottleneck is visible.
+2. Messaging between two processes (services/tools/messaging_peer.py): throughput and
+   one-way latency of the typed bus (shared/mesh/bus.py) against bare zenoh-python with
+   raw bytes of the same size, per message (a joint-state message) and batched (a
+   30-tick state batch), none lost.
 3. Odometry accuracy on one joint-state stream of a ten-lap mission: the seed's method
    (Euler on wheel velocities sampled by a 20 Hz timer) against ours (exact arc on
    encoder positions).
-4. Cost growth: mesh wall time per simulated second against the control rate and the
-   number of laps, with the slope of a linear fit.
+4. Cost growth: mesh wall time against the number of laps, with the slope of a linear fit.
 Prints a table and writes bench.json. Not part of the tests: figures, not pass/fail.
 """
 
@@ -26,7 +29,6 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -35,16 +37,21 @@ import numpy as np
 import zenoh
 
 from services.tools.boxes_mission import BoxesMission
-from shared.contract.messages import JointStates
+from shared.contract.messages import JointStates, StateBatch
+from shared.core.goal_executor import CLOSED_LOOP, OPEN_LOOP
 from shared.mesh.bus import Bus
 from shared.mesh.service import ConfigError
 from shared.mesh.session import build_config, free_port, open_session
 from shared.mesh.supervision import REPO, MeshOptions, ServiceMesh
 
+CONTROL_HZ = 60
+CLOSED_LOOP_PERIOD = 6  # the controller's default: 10 Hz over 60 Hz state
+BATCH_ROWS = 30  # the sim's default batch
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--laps", default="1,2,5,10", help="lap counts for the overhead and growth runs")
-    parser.add_argument("--rates", default="30,60,120,240", help="control rates (Hz) for the growth runs, 1 lap")
+    parser.add_argument("--laps", default="1,2,5,10", help="lap counts for the open-loop overhead and growth runs")
+    parser.add_argument("--closed-loop-laps", default="1,10", help="lap counts for the closed-loop overhead runs")
     parser.add_argument("--messages", type=int, default=20000, help="messages per throughput run")
     parser.add_argument("--pings", type=int, default=2000, help="round trips per latency run")
     parser.add_argument("--output", type=Path, default=Path("bench.json"))
@@ -53,21 +60,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     try:
         laps = [int(v) for v in args.laps.split(",")]
-        rates = [int(v) for v in args.rates.split(",")]
+        closed_laps = [int(v) for v in args.closed_loop_laps.split(",") if v]
     except ValueError as exc:
-        raise ConfigError(f"--laps and --rates take comma-separated integers: {exc}") from exc
-    if any(r <= 0 or 240 % r for r in rates) or any(n < 1 for n in laps):
-        raise ConfigError("--rates must divide 240 Hz and --laps be positive")
+        raise ConfigError(f"--laps and --closed-loop-laps take comma-separated integers: {exc}") from exc
+    if any(n < 1 for n in laps + closed_laps) or args.messages < 100 or args.pings < 10:
+        raise ConfigError("laps must be positive, --messages >= 100, --pings >= 10")
     results: dict = {"machine": machine()}
     print(f"machine: {results['machine']['cpu']}, {results['machine']['cores']} cores", flush=True)
     results["messaging"] = messaging(args.messages, args.pings)
     print_messaging(results["messaging"])
-    results["laps"] = [mesh_against_bare(n, 60) for n in laps]
-    results["rates"] = [mesh_against_bare(1, rate) for rate in rates if rate != 60] + \
-        [row for row in results["laps"] if row["laps"] == 1]
-    results["rates"].sort(key=lambda row: row["control_hz"])
-    print_overhead(results)
-    results["growth"] = growth(results)
+    results["overhead"] = [mesh_against_bare(OPEN_LOOP, n) for n in laps] + \
+        [mesh_against_bare(CLOSED_LOOP, n) for n in closed_laps]
+    print_overhead(results["overhead"])
+    results["growth"] = growth([row for row in results["overhead"] if row["mode"] == OPEN_LOOP])
     print_growth(results["growth"])
     results["odometry"] = odometry_accuracy(max(10, max(laps)))
     print_odometry(results["odometry"])
@@ -91,28 +96,34 @@ def machine() -> dict:
 # -- 1 and 4: the mesh against the bare loop -------------------------------------------------
 
 
-def mesh_against_bare(laps: int, control_hz: int) -> dict:
+def mesh_against_bare(mode: str, laps: int) -> dict:
     run_dir = Path(tempfile.mkdtemp(prefix="wheelmesh-bench-"))
     options = MeshOptions(endpoint=f"tcp/127.0.0.1:{free_port()}", run_dir=run_dir, realtime_factor=0.0,
-                          sim_args=[f"--control-hz={control_hz}"])
+                          control_mode=mode, control_period=CLOSED_LOOP_PERIOD if mode == CLOSED_LOOP else None)
     mesh = ServiceMesh(options)
     mesh.start()
     try:
         mesh.wait_ready()
         mesh.watch()
+        cpu_before = mesh.cpu_seconds()
         summary = BoxesMission(mesh.bus, mesh.keys, progress=lambda _line: None).run(laps)
+        cpu = {name: used - cpu_before.get(name, 0.0) for name, used in mesh.cpu_seconds().items()}
         if mesh.died is not None:
             raise mesh.died  # its log stays in run_dir
     finally:
         mesh.stop()
     shutil.rmtree(run_dir, ignore_errors=True)
-    ticks = round(summary.sim_time_s * control_hz)
-    bare_s = bare_loop("overhead", f"--laps={laps}", f"--control-hz={control_hz}", f"--ticks={ticks}")["wall_s"]
-    row = {"laps": laps, "control_hz": control_hz, "sim_time_s": summary.sim_time_s, "ticks": ticks,
-           "mesh_wall_s": summary.wall_time_s, "bare_wall_s": bare_s,
-           "ratio": summary.wall_time_s / bare_s,
-           "mesh_wall_per_sim_s": summary.wall_time_s / summary.sim_time_s}
-    print(f"  {laps} lap(s) at {control_hz} Hz: mesh {row['mesh_wall_s']:.1f} s, bare {bare_s:.1f} s", flush=True)
+    ticks = round(summary.sim_time_s * CONTROL_HZ)
+    bare_s = bare_loop("overhead", f"--laps={laps}", f"--control-hz={CONTROL_HZ}", f"--ticks={ticks}",
+                       f"--mode={mode}", f"--control-period={CLOSED_LOOP_PERIOD}")["wall_s"]
+    row = {"mode": mode, "laps": laps, "control_hz": CONTROL_HZ,
+           "control_period_ticks": CLOSED_LOOP_PERIOD if mode == CLOSED_LOOP else None,
+           "sim_time_s": summary.sim_time_s, "ticks": ticks,
+           "mesh_wall_s": summary.wall_time_s, "bare_wall_s": bare_s, "ratio": summary.wall_time_s / bare_s,
+           "cpu_us_per_tick": {name: used / ticks * 1e6 for name, used in cpu.items()},
+           "closure": {"true_distance_from_start_m": summary.closure.true_distance_from_start_m,
+                       "odom_error_m": summary.closure.odom_error_m}}
+    print(f"  {mode} {laps} lap(s): mesh {row['mesh_wall_s']:.1f} s, bare {bare_s:.1f} s", flush=True)
     return row
 
 
@@ -123,33 +134,18 @@ def bare_loop(*args: str) -> dict:
     return json.loads(result.stdout)
 
 
-def growth(results: dict) -> dict:
-    def fit(xs, ys):
-        if len(set(xs)) < 2:
-            return {"slope": float("nan"), "intercept": float("nan"), "r2": float("nan")}
-        slope, intercept = np.polyfit(xs, ys, 1)
-        predicted = np.polyval([slope, intercept], xs)
-        ss_res = float(np.sum((np.asarray(ys) - predicted) ** 2))
-        ss_tot = float(np.sum((np.asarray(ys) - np.mean(ys)) ** 2)) or 1.0
-        return {"slope": float(slope), "intercept": float(intercept), "r2": 1.0 - ss_res / ss_tot}
-
-    laps = results["laps"]
-    rates = results["rates"]
-    return {
-        "wall_s_per_lap": fit([r["laps"] for r in laps], [r["mesh_wall_s"] for r in laps]),
-        "wall_per_sim_s_per_hz": fit([r["control_hz"] for r in rates], [r["mesh_wall_per_sim_s"] for r in rates]),
-    }
+def growth(rows: list[dict]) -> dict:
+    xs, ys = [r["laps"] for r in rows], [r["mesh_wall_s"] for r in rows]
+    if len(set(xs)) < 2:
+        return {"wall_s_per_lap": {"slope": float("nan"), "intercept": float("nan"), "r2": float("nan")}}
+    slope, intercept = np.polyfit(xs, ys, 1)
+    predicted = np.polyval([slope, intercept], xs)
+    ss_res = float(np.sum((np.asarray(ys) - predicted) ** 2))
+    ss_tot = float(np.sum((np.asarray(ys) - np.mean(ys)) ** 2)) or 1.0
+    return {"wall_s_per_lap": {"slope": float(slope), "intercept": float(intercept), "r2": 1.0 - ss_res / ss_tot}}
 
 
-# -- 2: messaging ------------------------------------------------------------------------------
-
-
-def _sessions() -> tuple[zenoh.Session, zenoh.Session]:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    publisher = open_session(build_config(listen=[endpoint], hub=True))
-    subscriber = open_session(build_config(connect=[endpoint]))
-    time.sleep(0.5)
-    return publisher, subscriber
+# -- 2: messaging between two processes --------------------------------------------------------
 
 
 def _joint_states(i: int) -> JointStates:
@@ -157,78 +153,93 @@ def _joint_states(i: int) -> JointStates:
                        position=[0.001 * i, 0.002 * i], velocity=[3.0, 3.0])
 
 
+def _state_batch(i: int) -> StateBatch:
+    rows = range(i * BATCH_ROWS, (i + 1) * BATCH_ROWS)
+    column = [0.001 * r for r in rows]
+    return StateBatch(stamp_ns=[r * 16_666_667 for r in rows], tick=list(rows),
+                      joints=["left_wheel_joint", "right_wheel_joint"], left_position=column, right_position=column,
+                      left_velocity=column, right_velocity=column, x=column, y=column, theta=column, v=column,
+                      omega=column, command_left=column, command_right=column, contacts=[[] for _ in rows])
+
+
+MAKERS = {"joint_states": _joint_states, "state_batch": _state_batch}
+
+
+class _Peer:
+    """messaging_peer.py in a process of its own, connected to our session's endpoint."""
+
+    def __init__(self, role: str, kind: str, payload: str, endpoint: str, count: int = 0):
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "services.tools.messaging_peer", role, f"--kind={kind}", f"--payload={payload}",
+             f"--endpoint={endpoint}", f"--count={count}"], cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+            text=True)
+        if self.proc.stdout.readline().strip() != "ready":
+            raise RuntimeError("the messaging peer did not start")
+        time.sleep(0.3)  # its subscription routes to us
+
+    def result(self) -> dict:
+        out, _ = self.proc.communicate(timeout=120)
+        return json.loads(out.strip().splitlines()[-1]) if out.strip() else {}
+
+
 def messaging(count: int, pings: int) -> dict:
-    sample = msgspec.msgpack.encode(_joint_states(1))
-    out = {"payload_bytes": len(sample)}
-    for kind in ("typed", "raw"):
-        out[kind] = {"throughput": _throughput(kind, count), "latency": _latency(kind, pings)}
+    out = {}
+    for payload, maker in MAKERS.items():
+        out[payload] = {"payload_bytes": len(msgspec.msgpack.encode(maker(1)))}
+        for kind in ("typed", "raw"):
+            out[payload][kind] = {"throughput": _throughput(kind, payload, count), "latency": _latency(kind, payload,
+                                                                                                      pings)}
+    # bench.json's summary keys: the per-message figures
+    out["typed"], out["raw"] = out["joint_states"]["typed"], out["joint_states"]["raw"]
     return out
 
 
-def _throughput(kind: str, count: int) -> dict:
-    pub_session, sub_session = _sessions()
-    received = [0]
-    done = threading.Event()
-    raw_payload = msgspec.msgpack.encode(_joint_states(1))
+def _hub() -> tuple[Bus, str]:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    return Bus(open_session(build_config(listen=[endpoint], hub=True))), endpoint
+
+
+def _throughput(kind: str, payload: str, count: int) -> dict:
+    bus, endpoint = _hub()
+    maker = MAKERS[payload]
     try:
+        peer = _Peer("count", kind, payload, endpoint, count)
         if kind == "typed":
-            pub_bus, sub_bus = Bus(pub_session), Bus(sub_session)
-
-            def on_message(_m: JointStates) -> None:
-                received[0] += 1
-                if received[0] == count:
-                    done.set()
-
-            sub_bus.subscribe("bench/joint_states", JointStates, on_message)
-            time.sleep(0.5)
-            publisher = pub_bus.publisher("bench/joint_states")
-            messages = [_joint_states(i) for i in range(count)]
-            start = time.perf_counter()
+            publisher = bus.publisher("bench/ping")
+            messages = [maker(i) for i in range(count)]
             for message in messages:
                 publisher.put(message)
         else:
-            def on_sample(_s) -> None:
-                received[0] += 1
-                if received[0] == count:
-                    done.set()
-
-            subscriber = sub_session.declare_subscriber("bench/raw", on_sample)
-            time.sleep(0.5)
-            publisher = pub_session.declare_publisher("bench/raw", congestion_control=zenoh.CongestionControl.BLOCK)
-            start = time.perf_counter()
+            raw = msgspec.msgpack.encode(maker(1))
+            publisher = bus.session.declare_publisher("bench/ping", congestion_control=zenoh.CongestionControl.BLOCK)
             for _ in range(count):
-                publisher.put(raw_payload)
-        done.wait(60)
-        elapsed = time.perf_counter() - start
-        if kind == "raw":
-            subscriber.undeclare()
+                publisher.put(raw)
+        result = peer.result()
     finally:
-        pub_session.close()
-        sub_session.close()
-    return {"messages": count, "received": received[0], "lost": count - received[0],
-            "messages_per_s": received[0] / elapsed}
+        bus.close()
+    received = result.get("received", 0)
+    span = result.get("first_to_last_s", 0.0)
+    return {"messages": count, "received": received, "lost": count - received,
+            "messages_per_s": (received - 1) / span if span > 0 else float("nan")}
 
 
-def _latency(kind: str, pings: int) -> dict:
-    """Round trips through an echo on a second session; one-way = round trip / 2."""
-    a, b = _sessions()
+def _latency(kind: str, payload: str, pings: int) -> dict:
+    """Round trips through the peer's echo; one-way = round trip / 2."""
+    bus, endpoint = _hub()
+    maker = MAKERS[payload]
     replies: queue.SimpleQueue = queue.SimpleQueue()
-    raw_payload = msgspec.msgpack.encode(_joint_states(1))
     try:
+        peer = _Peer("echo", kind, payload, endpoint)
         if kind == "typed":
-            bus_a, bus_b = Bus(a), Bus(b)
-            echo = bus_b.publisher("bench/pong")
-            bus_b.subscribe("bench/ping", JointStates, echo.put)
-            bus_a.subscribe("bench/pong", JointStates, replies.put)
-            ping = bus_a.publisher("bench/ping")
-            send = lambda i: ping.put(_joint_states(i))  # noqa: E731
+            bus.subscribe("bench/pong", type(maker(0)), replies.put)
+            ping = bus.publisher("bench/ping")
+            send = lambda i: ping.put(maker(i))  # noqa: E731
         else:
-            echo_pub = b.declare_publisher("bench/rawpong", congestion_control=zenoh.CongestionControl.BLOCK)
-            b.declare_subscriber("bench/rawping", lambda s: echo_pub.put(s.payload.to_bytes()))
-            a.declare_subscriber("bench/rawpong", lambda s: replies.put(s.payload.to_bytes()))
-            ping_pub = a.declare_publisher("bench/rawping", congestion_control=zenoh.CongestionControl.BLOCK)
-            send = lambda _i: ping_pub.put(raw_payload)  # noqa: E731
-        time.sleep(0.5)
+            raw = msgspec.msgpack.encode(maker(1))
+            bus.session.declare_subscriber("bench/pong", lambda s: replies.put(s.payload.to_bytes()))
+            raw_ping = bus.session.declare_publisher("bench/ping", congestion_control=zenoh.CongestionControl.BLOCK)
+            send = lambda _i: raw_ping.put(raw)  # noqa: E731
+        time.sleep(0.3)
         for i in range(50):  # warm up
             send(i)
             replies.get(timeout=5)
@@ -238,9 +249,10 @@ def _latency(kind: str, pings: int) -> dict:
             send(i)
             replies.get(timeout=5)
             samples.append((time.perf_counter() - start) / 2 * 1e6)
+        peer.proc.stdin.close()
+        peer.proc.wait(timeout=30)
     finally:
-        a.close()
-        b.close()
+        bus.close()
     samples.sort()
     return {"p50_us": samples[len(samples) // 2], "p99_us": samples[int(len(samples) * 0.99)],
             "mean_us": statistics.fmean(samples)}
@@ -259,28 +271,31 @@ def odometry_accuracy(laps: int) -> dict:
 
 
 def print_messaging(m: dict) -> None:
-    print(f"\nmessaging ({m['payload_bytes']}-byte joint-state message, two sessions over loopback TCP)")
-    print(f"{'':<8}{'msg/s':>12}{'lost':>7}{'p50 us':>9}{'p99 us':>9}")
-    for kind in ("typed", "raw"):
-        t, lat = m[kind]["throughput"], m[kind]["latency"]
-        print(f"{kind:<8}{t['messages_per_s']:>12.0f}{t['lost']:>7}{lat['p50_us']:>9.1f}{lat['p99_us']:>9.1f}")
-    throughput_ratio = m["typed"]["throughput"]["messages_per_s"] / m["raw"]["throughput"]["messages_per_s"]
-    print(f"typed/raw throughput {throughput_ratio:.2f}x, "
-          f"latency p50 {m['typed']['latency']['p50_us'] / m['raw']['latency']['p50_us']:.2f}x")
+    print("\nmessaging between two processes over loopback TCP (typed bus vs bare zenoh-python)")
+    print(f"{'':<24}{'bytes':>7}{'msg/s':>11}{'lost':>6}{'p50 us':>9}{'p99 us':>9}")
+    for payload in MAKERS:
+        for kind in ("typed", "raw"):
+            t, lat = m[payload][kind]["throughput"], m[payload][kind]["latency"]
+            print(f"{payload + ' ' + kind:<24}{m[payload]['payload_bytes']:>7}{t['messages_per_s']:>11.0f}"
+                  f"{t['lost']:>6}{lat['p50_us']:>9.1f}{lat['p99_us']:>9.1f}")
+        typed, raw = m[payload]["typed"], m[payload]["raw"]
+        print(f"  {payload}: typed/raw throughput "
+              f"{typed['throughput']['messages_per_s'] / raw['throughput']['messages_per_s']:.2f}x, "
+              f"latency p50 {typed['latency']['p50_us'] / raw['latency']['p50_us']:.2f}x")
 
 
-def print_overhead(results: dict) -> None:
-    print("\nmesh overhead (lockstep, all services) against the bare in-process loop")
-    print(f"{'laps':>5}{'Hz':>6}{'sim s':>9}{'mesh s':>9}{'bare s':>9}{'ratio':>8}{'mesh s/sim s':>14}")
-    for row in results["laps"] + [r for r in results["rates"] if r["control_hz"] != 60]:
-        print(f"{row['laps']:>5}{row['control_hz']:>6}{row['sim_time_s']:>9.1f}{row['mesh_wall_s']:>9.1f}"
-              f"{row['bare_wall_s']:>9.2f}{row['ratio']:>8.1f}{row['mesh_wall_per_sim_s']:>14.4f}")
+def print_overhead(rows: list[dict]) -> None:
+    print("\nmesh (lockstep, every service) against the bare in-process loop; CPU per tick per service")
+    print(f"{'mode':<12}{'laps':>5}{'sim s':>9}{'mesh s':>9}{'bare s':>9}{'ratio':>7}   cpu us/tick")
+    for row in rows:
+        cpu = ", ".join(f"{name} {us:.0f}" for name, us in sorted(row["cpu_us_per_tick"].items()))
+        print(f"{row['mode']:<12}{row['laps']:>5}{row['sim_time_s']:>9.1f}{row['mesh_wall_s']:>9.1f}"
+              f"{row['bare_wall_s']:>9.2f}{row['ratio']:>7.2f}   {cpu}")
 
 
 def print_growth(g: dict) -> None:
-    laps, rates = g["wall_s_per_lap"], g["wall_per_sim_s_per_hz"]
-    print(f"\ncost growth: {laps['slope']:.2f} s of wall time per lap (R^2 {laps['r2']:.4f}); "
-          f"{rates['slope'] * 1000:.3f} ms of wall per sim second per Hz of control rate (R^2 {rates['r2']:.4f})")
+    laps = g["wall_s_per_lap"]
+    print(f"\ncost growth (open loop): {laps['slope']:.2f} s of wall time per lap (R^2 {laps['r2']:.4f})")
 
 
 def print_odometry(o: dict) -> None:

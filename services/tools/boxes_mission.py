@@ -106,7 +106,8 @@ class BoxesMission:
         # set: the run then starts at the same instant whatever the requests' timing.
         with LockstepHold(self.bus, self.keys, "mission") as now_ns:
             self._request(self.keys.sim_reset, ResetRequest(fresh_physics=True), ResetReply, ready_timeout)
-            self._request(self.keys.odom_reset, ResetRequest(), Odometry, ready_timeout)
+            # From the held tick on, whatever of the old world is still on its way.
+            self._request(self.keys.odom_reset, ResetRequest(after_stamp_ns=now_ns), Odometry, ready_timeout)
             # Start once the odometry's reset has taken effect and the robot has settled.
             start_ns = now_ns + int(SETTLE_S * 1e9)
             reply = self.bus.request(self.keys.controller_goals, GoalsRequest(goals=goals, start_stamp_ns=start_ns),

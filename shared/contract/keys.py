@@ -39,6 +39,14 @@ class Keys:
         return self._key("clock")
 
     @property
+    def state(self) -> str:
+        return self._key("state")
+
+    @property
+    def odom_batch(self) -> str:
+        return self._key("odom/batch")
+
+    @property
     def joint_states(self) -> str:
         return self._key("joint_states")
 
@@ -108,8 +116,8 @@ class Keys:
         return self._key(f"@lockstep/participants/{name}")
 
     @property
-    def lockstep_acks(self) -> str:
-        return self._key("@lockstep/ack/*")
+    def lockstep_horizons(self) -> str:
+        return self._key("@lockstep/horizon/*")
 
-    def lockstep_ack(self, name: str) -> str:
-        return self._key(f"@lockstep/ack/{name}")
+    def lockstep_horizon(self, name: str) -> str:
+        return self._key(f"@lockstep/horizon/{name}")

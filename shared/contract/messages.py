@@ -49,6 +49,31 @@ class GroundTruth(Message):
     contacts: list[str] = []  # what touches the robot at this instant, the ground aside (e.g. "box_south")
 
 
+class StateBatch(Message):
+    """Consecutive control ticks of the sim's state in columns (one row per tick): what
+    `clock`, `joint_states` and `ground_truth` carry, for many ticks in one message. The
+    sim publishes one every `--batch` ticks and always before it waits, so nobody waits
+    for a tick that sits in an unsent batch. A row may repeat the newest stamp of an
+    earlier batch (the sim publishes its current tick again for a late joiner): a
+    consumer skips rows not newer than what it has."""
+
+    stamp_ns: list[int]  # sim time of each row
+    tick: list[int]
+    joints: list[str]  # the two wheel joints, in the order of the columns below
+    left_position: list[float]  # rad, continuous
+    right_position: list[float]
+    left_velocity: list[float]  # rad/s
+    right_velocity: list[float]
+    x: list[float]  # true pose of base_link in the world, m
+    y: list[float]
+    theta: list[float]  # rad, [-pi, pi)
+    v: list[float]  # m/s
+    omega: list[float]  # rad/s
+    command_left: list[float]  # the wheel rates applied over the step that starts at the row, rad/s
+    command_right: list[float]
+    contacts: list[list[str]]  # what touched the robot at each row, the ground aside
+
+
 class WheelCommand(Message):
     """Both wheels in one message, so they always start and stop together."""
 
@@ -71,6 +96,18 @@ class Odometry(Message):
     distance: float = 0.0  # path length integrated since the last reset, m
     frame_id: str = "odom"
     child_frame_id: str = "base_link"
+
+
+class OdometryBatch(Message):
+    """The odometry of one StateBatch's rows, in columns (see Odometry for the fields)."""
+
+    stamp_ns: list[int]
+    x: list[float]
+    y: list[float]
+    theta: list[float]  # rad, [-pi, pi)
+    v: list[float]
+    omega: list[float]
+    distance: list[float]  # path length integrated since the last reset, m
 
 
 class Transform(Message):
@@ -122,6 +159,9 @@ class ResetRequest(Message):
     y: float = 0.0
     theta: float = 0.0
     fresh_physics: bool = False  # sim only: rebuild the physics world (encoders restart at 0)
+    # odometry only: the reset applies from the first sample stamped after this (a
+    # sample of this instant or before, arriving later, is ignored); None: at once
+    after_stamp_ns: StampNs | None = None
 
 
 class ResetReply(Message):
@@ -201,16 +241,46 @@ class ControllerStatus(Message):
 # --- lockstep --------------------------------------------------------------------------
 
 
-class TickAck(Message):
-    """A lockstep participant has finished everything it does for the tick at `stamp_ns`.
+class CommandSegment(Message):
+    """Wheel rates (rad/s) from `start_ns` of sim time until the next segment starts."""
 
-    `commanded` says it published a `cmd/wheels` stamped with this tick: the sim then
-    also waits for that command, since Zenoh keeps order per key, not across keys.
-    """
+    start_ns: StampNs
+    left: float
+    right: float
 
-    stamp_ns: StampNs
-    participant: str
-    commanded: bool = False
+
+class Horizon(Message):
+    """A lockstep participant's promise: nothing more will come from it for the ticks
+    stamped before `until_ns` beyond what it has sent. The sim steps every tick stamped
+    below the smallest live promise and waits only there. A commanding participant sends
+    the wheel rates of those ticks with the promise (`commands`, stamped segments), so a
+    promise and its commands always arrive together. The participant is named by the key
+    it publishes on, never by the payload."""
+
+    until_ns: StampNs
+    commands: list[CommandSegment] = []
+
+
+def state_rows(batch: StateBatch) -> list[tuple[Clock, JointStates, GroundTruth]]:
+    """The rows of a StateBatch as the per-tick messages they stand for."""
+    return [
+        (Clock(stamp_ns=stamp, tick=batch.tick[i]),
+         JointStates(stamp_ns=stamp, name=batch.joints, position=[batch.left_position[i], batch.right_position[i]],
+                     velocity=[batch.left_velocity[i], batch.right_velocity[i]]),
+         GroundTruth(stamp_ns=stamp, x=batch.x[i], y=batch.y[i], theta=batch.theta[i], v=batch.v[i],
+                     omega=batch.omega[i], contacts=batch.contacts[i]))
+        for i, stamp in enumerate(batch.stamp_ns)
+    ]
+
+
+def odometry_rows(batch: OdometryBatch) -> list[Odometry]:
+    """The rows of an OdometryBatch as Odometry messages."""
+    return [
+        Odometry(stamp_ns=stamp, x=batch.x[i], y=batch.y[i], theta=batch.theta[i],
+                 quaternion=yaw_to_quaternion(batch.theta[i]), v=batch.v[i], omega=batch.omega[i],
+                 distance=batch.distance[i])
+        for i, stamp in enumerate(batch.stamp_ns)
+    ]
 
 
 def yaw_to_quaternion(theta: float) -> tuple[float, float, float, float]:

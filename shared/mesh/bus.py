@@ -108,6 +108,14 @@ class RawSample:
     payload: bytes
 
 
+@dataclass(frozen=True)
+class Keyed:
+    """A decoded message with the key it arrived on (e.g. to name its sender by the key)."""
+
+    key: str
+    message: Message
+
+
 class Bus:
     """A service's typed view of its Zenoh session; closes everything it declared."""
 
@@ -148,6 +156,20 @@ class Bus:
     def subscribe_to(self, key: str, message_type: type[M], inbox: queue.SimpleQueue) -> Any:
         """Put each well-formed message on `key` into `inbox` (never blocks)."""
         return self.subscribe(key, message_type, inbox.put)
+
+    def subscribe_keyed(self, key: str, message_type: type[M], inbox: queue.SimpleQueue) -> Any:
+        """Put each well-formed message on `key` into `inbox` as `Keyed(key, message)`."""
+        decoder = msgspec.msgpack.Decoder(message_type)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            if sample.kind != zenoh.SampleKind.PUT:
+                return
+            sample_key = str(sample.key_expr)
+            message = self.decode(RawSample(sample_key, sample.payload.to_bytes()), decoder)
+            if message is not None:
+                inbox.put(Keyed(sample_key, message))
+
+        return self._declare(self.session.declare_subscriber(key, on_sample))
 
     def subscribe_raw(self, key: str, inbox: queue.SimpleQueue) -> None:
         """Put every sample on `key` into `inbox` undecoded, as a `RawSample`; the node

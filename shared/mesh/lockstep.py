@@ -1,14 +1,13 @@
 """The participant side of lockstep stepping (the sim's side is `shared.core.barrier`).
 
 A participant declares a liveliness token `wheelmesh/<robot>/@lockstep/participants/<name>`
-and, after it has done (and published) everything it does for a sim tick, acknowledges
-that tick's stamp on `wheelmesh/<robot>/@lockstep/ack/<name>`. Both live under a verbatim
-`@lockstep` chunk, which `wheelmesh/<robot>/**` does not match, so the per-tick protocol
-traffic reaches only the sim. Zenoh delivers in order per key but not across keys, so
-nothing here relies on one message overtaking another: everything carries the stamp of
-the tick it belongs to. A simulator in lockstep advances only when every live
-participant has acknowledged the current tick; one that closes its session drops out of
-the barrier on its own. Outside lockstep the acknowledgements are simply not read.
+and promises how far ahead it is covered on `wheelmesh/<robot>/@lockstep/horizon/<name>`
+(a `Horizon`: "nothing more from me for the ticks stamped before `until_ns`", with the
+wheel rates of those ticks for a commanding participant). Both live under a verbatim
+`@lockstep` chunk, which `wheelmesh/<robot>/**` does not match, so the protocol traffic
+reaches only the sim. A simulator in lockstep steps every tick below the smallest live
+promise; one that closes its session drops out of the barrier on its own. Outside
+lockstep the promises' commands are used and the promises are not waited for.
 """
 
 from __future__ import annotations
@@ -17,7 +16,7 @@ import queue
 import time
 
 from shared.contract.keys import Keys
-from shared.contract.messages import Clock, Odometry, TickAck, WheelCommand
+from shared.contract.messages import Clock, CommandSegment, Horizon, Odometry
 from shared.mesh.bus import STOP_POLL_S, Bus, RequestError
 from shared.mesh.session import Interrupted
 
@@ -63,40 +62,30 @@ class LockstepHold:
 
 
 class LockstepParticipant:
-    """Joins the barrier as `name`; `command()` and `ack()` answer a tick, `answer_repeat()`
-    answers a tick the sim publishes again."""
+    """Joins the barrier as `name`; `promise()` covers ticks ahead (with the wheel rates
+    of those ticks, for a commanding participant), `answer_repeat()` sends the last
+    promise again when the sim publishes a tick again (it is still waiting)."""
 
-    def __init__(self, bus: Bus, keys: Keys, name: str, *, commands: bool = False):
+    def __init__(self, bus: Bus, keys: Keys, name: str):
         self.name = name
-        self._commands = bus.publisher(keys.cmd_wheels) if commands else None  # with `commands` only
-        # Declare the ack publisher before the token: when the sim sees the token, our
-        # acknowledgements (and the subscriptions declared before this) already route.
-        self._ack = bus.publisher(keys.lockstep_ack(name), must_arrive=True)
-        self._last: TickAck | None = None
-        self._last_command: WheelCommand | None = None
+        # Declare the publisher before the token: when the sim sees the token, our promises
+        # (and the subscriptions declared before this) already route.
+        self._horizon = bus.publisher(keys.lockstep_horizon(name), must_arrive=True)
+        self._last: Horizon | None = None
         bus.settle()
         bus.declare_token(keys.lockstep_participant(name))
 
-    def command(self, command: WheelCommand) -> None:
-        """Publish the wheel command for the tick it is stamped with (ack it afterwards
-        with `commanded=True`)."""
-        self._last_command = command
-        self._commands.put(command)
+    def promise(self, until_ns: int, commands: list[CommandSegment] | None = None) -> None:
+        """Nothing more from us for the ticks stamped before `until_ns`; `commands`: the
+        wheel rates of those ticks, from each segment's start on."""
+        self._last = Horizon(until_ns=until_ns, commands=commands or [])
+        self._horizon.put(self._last)
 
-    def ack(self, stamp_ns: int, *, commanded: bool = False) -> None:
-        """Done with this tick; `commanded` if a wheel command stamped `stamp_ns` was sent."""
-        self._last = TickAck(stamp_ns=stamp_ns, participant=self.name, commanded=commanded)
-        self._ack.put(self._last)
-
-    def answer_repeat(self, stamp_ns: int) -> None:
-        """The sim published the tick at `stamp_ns` again: it is still waiting on it. If we
-        answered it, what we sent in the moment our links came up may have found no
-        subscriber yet, so the command and the acknowledgement go out again."""
-        if self._last is None or self._last.stamp_ns != stamp_ns:
-            return
-        if self._last_command is not None and self._last_command.stamp_ns == stamp_ns:
-            self._commands.put(self._last_command)
-        self._ack.put(self._last)
+    def answer_repeat(self) -> None:
+        """What we sent in the moment our links came up may have found no subscriber yet:
+        the sim, still waiting, published its tick again, so the promise goes out again."""
+        if self._last is not None:
+            self._horizon.put(self._last)
 
 
 def latest_odometry(bus: Bus, keys: Keys) -> Odometry | None:

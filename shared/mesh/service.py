@@ -27,7 +27,7 @@ from typing import Any
 
 from shared.contract.keys import DEFAULT_ROBOT, Keys
 from shared.contract.messages import Message, ServiceStats
-from shared.mesh.bus import Bus, QueryEvent
+from shared.mesh.bus import Bus, Keyed, QueryEvent
 from shared.mesh.session import Interrupted, add_zenoh_arguments, config_from_args, open_session
 
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
@@ -105,6 +105,7 @@ class Node:
         self.log = logging.getLogger(f"wheelmesh.{name}")
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
         self._handlers: dict[type, Callable[[Any], None]] = {}
+        self._keyed_handlers: dict[type, Callable[[str, Any], None]] = {}
 
     # -- wiring ------------------------------------------------------------------------------
 
@@ -112,6 +113,11 @@ class Node:
         """`handler(message)` on the node's thread for each well-formed message on `key`."""
         self.on(message_type, handler)
         self.bus.subscribe_to(key, message_type, self.inbox)
+
+    def subscribe_keyed(self, key: str, message_type: type[Message], handler: Callable[[str, Any], None]) -> None:
+        """`handler(key, message)` on the node's thread for each well-formed message on `key`."""
+        self._keyed_handlers[message_type] = handler
+        self.bus.subscribe_keyed(key, message_type, self.inbox)
 
     def serve(self, key: str, request_type: type[Message] | None, handler: Callable[[Any], Message], *,
               deferred: bool = False) -> None:
@@ -153,6 +159,8 @@ class Node:
         handler = self._handlers.get(type(event))
         if handler is not None:
             handler(event)
+        elif isinstance(event, Keyed) and type(event.message) in self._keyed_handlers:
+            self._keyed_handlers[type(event.message)](event.key, event.message)
         elif isinstance(event, QueryEvent):
             event.answer()
         else:

@@ -106,6 +106,7 @@ class MeshOptions:
     run_dir: Path = Path("runs")
     params: str | None = None
     control_mode: str = OPEN_LOOP
+    control_period: int | None = None  # closed loop: ticks per control period (None: the controller's default)
     lockstep: bool = True
     realtime_factor: float = 0.0
     record: bool = True
@@ -123,6 +124,8 @@ def add_mesh_arguments(parser: argparse.ArgumentParser, *, realtime_default: flo
     parser.add_argument("--params", metavar="FILE.toml|PRESET", default=None,
                         help="believed geometry and gains for odometry and controller (e.g. calibration.toml)")
     parser.add_argument("--mode", dest="control_mode", choices=MODES, default=OPEN_LOOP, help="controller mode")
+    parser.add_argument("--control-period", type=int, default=None, metavar="TICKS",
+                        help="closed loop: ticks per control period, also its latency (the controller's flag)")
     parser.add_argument("--pacing", choices=("lockstep", "realtime"), default="lockstep",
                         help="lockstep: every tick waits for controller and odometry (deterministic); "
                              "realtime: the sim keeps its own pace")
@@ -150,7 +153,8 @@ def mesh_options(args: argparse.Namespace) -> MeshOptions:
         raise ConfigError("--realtime-factor must be >= 0")
     return MeshOptions(
         robot=args.robot, endpoint=args.endpoint, run_dir=args.run_dir or new_run_dir(),
-        params=args.params, control_mode=args.control_mode, lockstep=args.pacing == "lockstep",
+        params=args.params, control_mode=args.control_mode, control_period=args.control_period,
+        lockstep=args.pacing == "lockstep",
         realtime_factor=args.realtime_factor, record=not args.no_record, gui=args.gui,
         log_level=args.log_level, sim_args=list(args.sim_arg),
     )
@@ -191,7 +195,8 @@ class ServiceMesh:
         commands = {
             "sim": ["sim", "--listen", o.endpoint, *pacing, *(["--gui"] if o.gui else []), *o.sim_args],
             "odometry": ["odometry", *connect, *params],
-            "controller": ["controller", *connect, *params, "--mode", o.control_mode],
+            "controller": ["controller", *connect, *params, "--mode", o.control_mode,
+                           *([] if o.control_period is None else ["--control-period", str(o.control_period)])],
             "markers": ["markers", *connect, "--file", str(o.run_dir / "markers.jsonl")],
         }
         if o.record:
@@ -238,6 +243,18 @@ class ServiceMesh:
                     self.stop_event.set()
 
         threading.Thread(target=watchdog, name="watchdog", daemon=True).start()
+
+    def cpu_seconds(self) -> dict[str, float]:
+        """CPU time (user + system) each running service has used so far, from /proc."""
+        tick = os.sysconf("SC_CLK_TCK")
+        used = {}
+        for name, service in self.services.items():
+            try:
+                fields = Path(f"/proc/{service.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            used[name] = (int(fields[11]) + int(fields[12])) / tick  # utime, stime
+        return used
 
     def check_alive(self) -> None:
         for service in self.services.values():

@@ -12,7 +12,17 @@ import time
 from dataclasses import dataclass
 
 from shared.contract.keys import Keys
-from shared.contract.messages import Clock, GroundTruth, JointStates, Odometry, WheelCommand
+from shared.contract.messages import (
+    Clock,
+    CommandSegment,
+    GroundTruth,
+    JointStates,
+    Odometry,
+    OdometryBatch,
+    StateBatch,
+    odometry_rows,
+    state_rows,
+)
 from shared.mesh.bus import Bus
 from shared.mesh.lockstep import LockstepParticipant, latest_odometry
 
@@ -45,12 +55,10 @@ class LockstepWheelDriver:
         self.with_odometry = with_odometry
         self.timeout = timeout
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
-        for key, message_type in (
-            (keys.ground_truth, GroundTruth), (keys.joint_states, JointStates), (keys.odom, Odometry),
-        ):
-            bus.subscribe_to(key, message_type, self.inbox)
-        bus.subscribe_to(keys.clock, Clock, self.inbox)
-        self.lockstep = LockstepParticipant(bus, keys, name, commands=True)
+        bus.subscribe_to(keys.state, StateBatch, self.inbox)
+        bus.subscribe_to(keys.odom_batch, OdometryBatch, self.inbox)
+        self.lockstep = LockstepParticipant(bus, keys, name)
+        self._rows: queue.SimpleQueue = queue.SimpleQueue()  # per-tick messages of the batches, in order
         self.clock: Clock | None = None
         self.truth: GroundTruth | None = None
         self.joints: JointStates | None = None
@@ -59,8 +67,18 @@ class LockstepWheelDriver:
         self._contacts: list[tuple[int, str]] = []  # (stamp, body) of every tick that touched something
 
     def _next(self, timeout: float | None = None) -> object:
+        """The next per-tick message (the rows of the batches, one at a time)."""
         try:
-            return self.inbox.get(timeout=self.timeout if timeout is None else timeout)
+            if self._rows.empty():
+                batch = self.inbox.get(timeout=self.timeout if timeout is None else timeout)
+                if isinstance(batch, StateBatch):  # each row's clock last: its state is in by then
+                    rows = [(joints, truth, clock) for clock, joints, truth in state_rows(batch)]
+                else:
+                    rows = [(odom,) for odom in odometry_rows(batch)]
+                for row in rows:
+                    for message in row:
+                        self._rows.put(message)
+            return self._rows.get_nowait()
         except queue.Empty:
             if timeout is not None:
                 return None
@@ -78,7 +96,7 @@ class LockstepWheelDriver:
         elif isinstance(event, Clock):
             if self.clock is None or event.tick > self.clock.tick:
                 return event
-            self.lockstep.answer_repeat(event.stamp_ns)
+            self.lockstep.answer_repeat()
         return None
 
     def next_tick(self) -> Clock:
@@ -114,9 +132,9 @@ class LockstepWheelDriver:
         return Snapshot(stamp, self.truth, self.joints, self.odom)
 
     def command(self, left: float, right: float) -> None:
-        """Command the current tick and acknowledge it (the sim then steps)."""
-        self.lockstep.command(WheelCommand(left=left, right=right, stamp_ns=self.clock.stamp_ns))
-        self.lockstep.ack(self.clock.stamp_ns, commanded=True)
+        """Wheel rates for the current tick, promised up to it alone (the sim steps once)."""
+        stamp = self.clock.stamp_ns
+        self.lockstep.promise(stamp + 1, [CommandSegment(start_ns=stamp, left=left, right=right)])
 
     def start(self) -> Snapshot:
         self.next_tick()

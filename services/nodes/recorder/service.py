@@ -31,14 +31,11 @@ from services.nodes.recorder.scene import MARKER_COLOR, TIMELINE, TRUE_COLOR, bl
 from shared.contract.keys import Keys
 from shared.contract.messages import (
     ControllerStatus,
-    GroundTruth,
-    JointStates,
     Marker,
     Message,
-    Odometry,
+    OdometryBatch,
     SimInfo,
-    WheelCommand,
-    yaw_to_quaternion,
+    StateBatch,
 )
 from shared.core.figures import heading_error, position_error
 from shared.core.history import StampedHistory
@@ -70,15 +67,26 @@ def run(args: argparse.Namespace) -> int:
 
 @dataclass
 class _Columns:
-    """Rows waiting to be sent for one entity: sim stamps and per-component values."""
+    """Rows waiting to be sent for one entity: sim stamps and per-component values, in
+    the chunks they came in (a batch's columns, or single rows)."""
 
-    stamps: list[int] = field(default_factory=list)
+    stamps: list = field(default_factory=list)
     values: dict[str, list] = field(default_factory=dict)
 
     def add(self, stamp_ns: int, **values) -> None:
-        self.stamps.append(stamp_ns)
+        self.extend([stamp_ns], **{name: [value] for name, value in values.items()})
+
+    def extend(self, stamps, **values) -> None:
+        self.stamps.append(np.asarray(stamps, dtype=np.int64))
         for name, value in values.items():
-            self.values.setdefault(name, []).append(value)
+            self.values.setdefault(name, []).append(np.asarray(value))
+
+    def take(self) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        stamps = np.concatenate(self.stamps)
+        values = {name: np.concatenate(chunks) for name, chunks in self.values.items()}
+        self.stamps.clear()
+        self.values.clear()
+        return stamps, values
 
 
 class Recorder(Node):
@@ -94,17 +102,17 @@ class Recorder(Node):
         self.paths: dict[str, list[tuple[float, float]]] = {"true": [], "estimated": []}
         self.markers: list[Marker] = []
         self.last_action = ""
+        self.last_state_ns = -1  # the newest row of the sim's state recorded
         self.info: SimInfo | None = None
         self.next_flush = time.monotonic() + FLUSH_EVERY_S
 
         def route(message_type: type[Message], handler: Callable[[Any], None]):
             return msgspec.msgpack.Decoder(message_type), handler
 
+        # The batches carry every tick; the per-tick keys (their newest rows) are counted only.
         self.routes = {
-            keys.ground_truth: route(GroundTruth, self._on_truth),
-            keys.odom: route(Odometry, self._on_odom),
-            keys.joint_states: route(JointStates, self._on_joints),
-            keys.cmd_wheels: route(WheelCommand, self._on_command),
+            keys.state: route(StateBatch, self._on_state),
+            keys.odom_batch: route(OdometryBatch, self._on_odometry),
             keys.controller_status: route(ControllerStatus, self._on_status),
             keys.marker_added: route(Marker, self._on_marker),
         }
@@ -163,25 +171,45 @@ class Recorder(Node):
             columns = self.pending[entity] = _Columns()
         return columns
 
-    def _pose(self, role: str, stamp_ns: int, x: float, y: float, theta: float) -> None:
-        self._columns(f"world/robot/{role}").add(stamp_ns, translation=(x, y, 0.0),
-                                                 quaternion=yaw_to_quaternion(theta))
+    def _poses(self, role: str, stamps: list[int], x: list[float], y: list[float], theta: list[float]) -> None:
+        xs, ys, thetas = np.asarray(x), np.asarray(y), np.asarray(theta)
+        zeros = np.zeros_like(xs)
+        self._columns(f"world/robot/{role}").extend(
+            stamps, translation=np.column_stack([xs, ys, zeros]),
+            quaternion=np.column_stack([zeros, zeros, np.sin(thetas / 2), np.cos(thetas / 2)]))
         path = self.paths[role]
-        previous = path[-1] if path else (x, y)
-        path.append((x, y))
-        # One short segment per sample: the view's time range draws them all.
-        self._columns(f"world/trajectory/{role}").add(
-            stamp_ns, strips=[(previous[0], previous[1], 0.005), (x, y, 0.005)])
+        previous = path[-1] if path else (xs[0], ys[0])
+        # One short segment per sample, from the one before: the view's time range draws them all.
+        starts = np.column_stack([np.concatenate([[previous[0]], xs[:-1]]), np.concatenate([[previous[1]], ys[:-1]])])
+        ends = np.column_stack([xs, ys])
+        lift = np.full((len(xs), 1), 0.005)
+        self._columns(f"world/trajectory/{role}").extend(
+            stamps, strips=np.stack([np.hstack([starts, lift]), np.hstack([ends, lift])], axis=1))
+        path.extend(zip(x, y, strict=True))
 
-    def _on_truth(self, m: GroundTruth) -> None:
-        self._pose("true", m.stamp_ns, m.x, m.y, m.theta)
-        self.truth.add(m.stamp_ns, (m.x, m.y, m.theta))
-        self._error(m.stamp_ns)
+    def _on_state(self, batch: StateBatch) -> None:
+        fresh = [i for i, stamp in enumerate(batch.stamp_ns) if stamp > self.last_state_ns]
+        if not fresh:
+            return  # a tick published again
+        self.last_state_ns = batch.stamp_ns[-1]
+        first = fresh[0]  # rows are in time order: the fresh ones are the last
+        stamps = batch.stamp_ns[first:]
+        x, y, theta = batch.x[first:], batch.y[first:], batch.theta[first:]
+        self._poses("true", stamps, x, y, theta)
+        for stamp, pose in zip(stamps, zip(x, y, theta, strict=True), strict=True):
+            self.truth.add(stamp, pose)
+            self._error(stamp)
+        for side in ("left", "right"):
+            self._columns(f"plots/wheels/{side}/measured").extend(
+                stamps, scalars=getattr(batch, f"{side}_velocity")[first:])
+            self._columns(f"plots/wheels/{side}/commanded").extend(
+                stamps, scalars=getattr(batch, f"command_{side}")[first:])
 
-    def _on_odom(self, m: Odometry) -> None:
-        self._pose("estimated", m.stamp_ns, m.x, m.y, m.theta)
-        self.odom.add(m.stamp_ns, (m.x, m.y, m.theta))
-        self._error(m.stamp_ns)
+    def _on_odometry(self, batch: OdometryBatch) -> None:
+        self._poses("estimated", batch.stamp_ns, batch.x, batch.y, batch.theta)
+        for stamp, x, y, theta in zip(batch.stamp_ns, batch.x, batch.y, batch.theta, strict=True):
+            self.odom.add(stamp, (x, y, theta))
+            self._error(stamp)
 
     def _error(self, stamp_ns: int) -> None:
         """Odometry against truth, once both poses of a stamp are in."""
@@ -193,15 +221,6 @@ class Recorder(Node):
 
     def _scalar(self, entity: str, stamp_ns: int, value: float) -> None:
         self._columns(entity).add(stamp_ns, scalars=value)
-
-    def _on_joints(self, m: JointStates) -> None:
-        for name, velocity in zip(m.name, m.velocity, strict=False):
-            side = name.split("_", 1)[0]
-            self._scalar(f"plots/wheels/{side}/measured", m.stamp_ns, velocity)
-
-    def _on_command(self, m: WheelCommand) -> None:
-        self._scalar("plots/wheels/left/commanded", m.stamp_ns, m.left)
-        self._scalar("plots/wheels/right/commanded", m.stamp_ns, m.right)
 
     def _on_status(self, m: ControllerStatus) -> None:
         self._scalar("plots/controller/queue_length", m.stamp_ns, m.queue_length)
@@ -228,18 +247,15 @@ class Recorder(Node):
         for entity, columns in self.pending.items():
             if not columns.stamps:
                 continue
-            times = [rr.TimeColumn(TIMELINE, duration=np.array(columns.stamps, dtype="timedelta64[ns]"))]
-            values = columns.values
+            stamps, values = columns.take()
+            times = [rr.TimeColumn(TIMELINE, duration=stamps.astype("timedelta64[ns]"))]
             if "scalars" in values:
-                data = rr.Scalars.columns(scalars=np.asarray(values["scalars"], dtype=np.float64))
+                data = rr.Scalars.columns(scalars=values["scalars"].astype(np.float64))
             elif "strips" in values:
-                data = rr.LineStrips3D.columns(strips=np.asarray(values["strips"], dtype=np.float32))
+                data = rr.LineStrips3D.columns(strips=values["strips"].astype(np.float32))
             else:
-                data = rr.Transform3D.columns(translation=np.asarray(values["translation"]),
-                                              quaternion=np.asarray(values["quaternion"]))
+                data = rr.Transform3D.columns(translation=values["translation"], quaternion=values["quaternion"])
             self.rec.send_columns(entity, indexes=times, columns=data)
-            columns.stamps.clear()
-            columns.values.clear()
 
     def write_png(self, path: Path) -> None:
         try:

@@ -3,8 +3,9 @@ messaging: what `wheelmesh bench` measures the mesh against.
 
 Run as its own process by the bench (`python -m services.nodes.sim.bare_loop ...`), so
 that the tools reach the sim only through a process boundary; prints one JSON object.
-- `overhead --laps N --control-hz H --ticks T`: wall time of T ticks of the open-loop
-  boxes mission, stepping the same world for the same number of physics steps;
+- `overhead --laps N --control-hz H --ticks T [--mode closed-loop --control-period P]`:
+  wall time of T ticks of the boxes mission, stepping the same world for the same number
+  of physics steps with the same controller, control period and latency as the mesh;
 - `accuracy --laps N`: one joint-state stream of an N-lap closed-loop mission of a robot
   whose true geometry is not the nominal one, integrated the seed's way (nominal r and l,
   Euler on the wheel velocities sampled by a 20 Hz timer) and ours (least-squares
@@ -33,20 +34,29 @@ CALIBRATION_SEGMENTS = [(3.0, 3.0), (-1.0, 1.0), (1.0, -1.0), (2.0, 3.0), (3.0, 
 CALIBRATION_SEGMENT_TICKS = 120  # 2 s at 60 Hz
 
 
-def overhead(laps: int, control_hz: float, ticks: int) -> dict:
+def overhead(laps: int, control_hz: float, ticks: int, mode: str = OPEN_LOOP, control_period: int = 1) -> dict:
+    """Closed loop as the mesh's controller runs it: a new command every `control_period`
+    ticks, computed from the odometry of one period before."""
     pacing = Pacing(control_hz=control_hz)
+    timebase = pacing.timebase
     physics = Physics(TrueRobot(), physics_hz=pacing.physics_hz)
-    executor = GoalExecutor(RobotParams().geometry, mode=OPEN_LOOP)
+    executor = GoalExecutor(RobotParams().geometry, mode=mode)
     executor.add_goals(lap_goals(laps))
     odometry = ArcOdometry(RobotParams().geometry)
-    steps = pacing.steps_per_tick
+    steps = timebase.steps_per_tick
+    poses: dict[int, tuple[float, float, float]] = {}
+    left = right = 0.0
     start = time.perf_counter()
     for tick in range(ticks):
-        stamp = pacing.stamp_ns(tick * steps)
+        stamp = timebase.tick_stamp_ns(tick)
         positions, _velocities = physics.wheel_states()
         physics.pose()
         odometry.update(stamp, *positions)
-        left, right, _ = executor.step(stamp)
+        poses[tick] = (odometry.x, odometry.y, odometry.theta)
+        if mode == OPEN_LOOP:
+            left, right, _ = executor.step(stamp)
+        elif tick % control_period == 0:
+            left, right, _ = executor.step(stamp, poses.pop(tick - control_period, poses[tick]))
         physics.set_wheel_rates(left, right)
         physics.step(steps)
     elapsed = time.perf_counter() - start
@@ -73,7 +83,8 @@ def _least_squares_in_process(physics: Physics, steps: int) -> RobotParams:
 
 def accuracy(laps: int) -> dict:
     pacing = Pacing()
-    steps = pacing.steps_per_tick
+    timebase = pacing.timebase
+    steps = timebase.steps_per_tick
     calibration_world = Physics(TrueRobot(**ACCURACY_ROBOT), physics_hz=pacing.physics_hz)
     calibrated = _least_squares_in_process(calibration_world, steps)
     calibration_world.close()
@@ -85,7 +96,7 @@ def accuracy(laps: int) -> dict:
     next_timer_ns = 0
     tick = 0
     while True:
-        stamp = pacing.stamp_ns(tick * steps)
+        stamp = timebase.tick_stamp_ns(tick)
         positions, velocities = physics.wheel_states()  # the seed's node kept the latest velocities
         ours.update(stamp, *positions)
         while next_timer_ns <= stamp:
@@ -119,10 +130,15 @@ def main(argv: list[str] | None = None) -> None:
     run.add_argument("--laps", type=int, required=True)
     run.add_argument("--control-hz", type=float, required=True)
     run.add_argument("--ticks", type=int, required=True)
+    run.add_argument("--mode", choices=(OPEN_LOOP, CLOSED_LOOP), default=OPEN_LOOP)
+    run.add_argument("--control-period", type=int, default=1)
     check = sub.add_parser("accuracy")
     check.add_argument("--laps", type=int, required=True)
     args = parser.parse_args(argv)
-    result = overhead(args.laps, args.control_hz, args.ticks) if args.what == "overhead" else accuracy(args.laps)
+    if args.what == "overhead":
+        result = overhead(args.laps, args.control_hz, args.ticks, args.mode, args.control_period)
+    else:
+        result = accuracy(args.laps)
     print(json.dumps(result))
 
 

@@ -1,13 +1,16 @@
 """`wheelmesh sim`: the PyBullet simulator as a Zenoh service. It owns time.
 
-Every control period (whole physics steps) it publishes `clock`, `joint_states` and
-`ground_truth` stamped with sim time, then waits according to its pacing, applies the
-latest `cmd/wheels` and steps the physics. Pacing:
+Every control period (whole physics steps) it records the state (wheel encoders, the
+true pose, what touches the robot, the command applied) as one row, and publishes the
+rows as a `state` batch every `--batch` ticks and always before it waits for anything,
+with the newest row also on the per-tick keys `clock`, `joint_states` and
+`ground_truth`. Before each step it applies the wheel rates the commanding participant
+scheduled for that stamp, else the latest `cmd/wheels`. Pacing:
 - real time times a factor (`--realtime-factor 1`, `5`, ...; 0 = as fast as possible);
-- lockstep (`--lockstep`): the next tick starts only when every live participant has
-  acknowledged the current one (the barrier: shared/core/barrier.py); a real-time factor
-  then caps the pace (`--lockstep --realtime-factor 0` runs as fast as the slowest
-  participant).
+- lockstep (`--lockstep`): the sim steps every tick stamped below the smallest live
+  promise (`@lockstep/horizon/<name>`, shared/core/barrier.py) and waits only there; a
+  real-time factor then caps the pace (`--lockstep --realtime-factor 0` runs as fast as
+  the participants' promises allow).
 All PyBullet calls and all query answers happen on this one thread.
 """
 
@@ -27,21 +30,24 @@ from shared.contract.keys import Keys
 from shared.contract.messages import (
     Clock,
     GroundTruth,
+    Horizon,
     JointStates,
     NominalRobot,
     ResetReply,
     ResetRequest,
     SimInfo,
-    TickAck,
+    StateBatch,
     WheelCommand,
 )
 from shared.contract.params import NOMINAL_RADIUS, NOMINAL_SEPARATION
-from shared.core.barrier import LockstepBarrier
+from shared.core.barrier import CommandSchedule, LockstepBarrier
 from shared.core.kinematics import wrap_angle
+from shared.core.timebase import Timebase
 from shared.mesh.bus import BadRequest, Bus
 from shared.mesh.service import ConfigError, Node, ServiceContext, add_service_arguments
 
 REPEAT_TICK_AFTER_S = 1.0  # wall s a lockstep tick waits before it is published again
+DEFAULT_BATCH_TICKS = 30  # see the README's Performance section for the measurement
 
 
 class LockstepStalled(RuntimeError):
@@ -56,15 +62,11 @@ class Pacing:
     lockstep: bool = False
     lockstep_timeout_s: float = 10.0  # wall s
     command_timeout_s: float = 0.5  # sim s; 0 disables
+    batch_ticks: int = DEFAULT_BATCH_TICKS  # rows per `state` batch, at most
 
     @property
-    def steps_per_tick(self) -> int:
-        return round(self.physics_hz / self.control_hz)
-
-    def stamp_ns(self, steps: int) -> int:
-        """Sim time after `steps` physics steps. From the integer step count, so sim time
-        never accumulates rounding error."""
-        return steps * 1_000_000_000 // round(self.physics_hz)
+    def timebase(self) -> Timebase:
+        return Timebase(self.physics_hz, self.control_hz)
 
     def validate(self) -> None:
         steps = self.physics_hz / self.control_hz if self.control_hz > 0 else 0
@@ -75,12 +77,46 @@ class Pacing:
             raise ConfigError("--realtime-factor must be >= 0 (0 = as fast as possible)")
         if self.command_timeout_s < 0 or self.lockstep_timeout_s <= 0:
             raise ConfigError("--command-timeout must be >= 0 and --lockstep-timeout > 0")
+        if not 1 <= self.batch_ticks <= 10_000:
+            raise ConfigError("--batch must be between 1 and 10000 ticks")
 
     def describe(self) -> str:
         pace = f"real time x{self.realtime_factor:g}" if self.realtime_factor > 0 else "as fast as possible"
         if self.lockstep:
             return f"lockstep, at most {pace}" if self.realtime_factor > 0 else "lockstep"
         return pace
+
+
+class _Rows:
+    """The rows of the next StateBatch, column by column."""
+
+    def __init__(self) -> None:
+        self.columns: dict[str, list] = {name: [] for name in StateBatch.__struct_fields__ if name != "joints"}
+
+    def __len__(self) -> int:
+        return len(self.columns["stamp_ns"])
+
+    def add(self, stamp_ns: int, tick: int, positions: list[float], velocities: list[float],
+            pose: tuple[float, float, float, float, float], applied: tuple[float, float], contacts: list[str]) -> None:
+        c = self.columns
+        c["stamp_ns"].append(stamp_ns)
+        c["tick"].append(tick)
+        c["left_position"].append(positions[0])
+        c["right_position"].append(positions[1])
+        c["left_velocity"].append(velocities[0])
+        c["right_velocity"].append(velocities[1])
+        for name, value in zip(("x", "y", "theta", "v", "omega"), pose, strict=True):
+            c[name].append(value)
+        c["command_left"].append(applied[0])
+        c["command_right"].append(applied[1])
+        c["contacts"].append(contacts)
+
+    def batch(self, joints: list[str]) -> StateBatch:
+        return StateBatch(joints=joints, **{name: list(values) for name, values in self.columns.items()})
+
+    def clear(self) -> None:
+        for values in self.columns.values():
+            values.clear()
 
 
 @dataclass(frozen=True)
@@ -109,6 +145,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help="wall seconds to wait for a participant before failing")
     sim.add_argument("--command-timeout", type=float, default=defaults.command_timeout_s,
                      help="stop the wheels after this many sim seconds without a command; 0 disables")
+    sim.add_argument("--batch", type=int, default=defaults.batch_ticks,
+                     help="ticks per `state` batch, at most (a batch also goes out whenever the sim waits)")
     truth = parser.add_argument_group("the robot's true geometry (never read by the estimators)")
     truth.add_argument("--true-radius-left", type=float, default=NOMINAL_RADIUS, help="m")
     truth.add_argument("--true-radius-right", type=float, default=NOMINAL_RADIUS, help="m")
@@ -119,7 +157,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     pacing = Pacing(physics_hz=args.physics_hz, control_hz=args.control_hz, realtime_factor=args.realtime_factor,
                     lockstep=args.lockstep, lockstep_timeout_s=args.lockstep_timeout,
-                    command_timeout_s=args.command_timeout)
+                    command_timeout_s=args.command_timeout, batch_ticks=args.batch)
     pacing.validate()
     robot = TrueRobot(radius_left=args.true_radius_left, radius_right=args.true_radius_right,
                       separation=args.true_separation, wheel_torque_limit=args.wheel_torque_limit)
@@ -146,6 +184,7 @@ class Simulator(Node):
                  new_physics: Callable[[], Physics], *, world: str = DEFAULT_WORLD):
         super().__init__("sim", bus, keys, stop)
         self.pacing = pacing
+        self.timebase = pacing.timebase
         self.world = world
         self.new_physics = new_physics
         self.physics = new_physics()
@@ -156,14 +195,22 @@ class Simulator(Node):
         self.steps = 0
         self.command = WheelCommand(left=0.0, right=0.0)
         self.command_received_ns: int | None = None
-        self.command_stamp_ns = -1  # the newest stamp a received command carried
+        self.command_stamp_ns = -1  # the newest stamp a received cmd/wheels carried
         self.barrier = LockstepBarrier()
+        self.schedule = CommandSchedule()
+        self.commanders: set[str] = set()  # participants whose promises carry commands
+        self.early: dict[str, Horizon] = {}  # promises that came before their participant's token
+        self.rows = _Rows()
+        self.newest: tuple | None = None  # the newest row, for publishing it again
+        self.applied = (0.0, 0.0)  # the wheel rates of the step that ends at the next row
+        self.record()  # tick 0, published when the loop starts
 
+        self.state_pub = bus.publisher(keys.state)
         self.clock_pub = bus.publisher(keys.clock)
         self.joint_pub = bus.publisher(keys.joint_states)
         self.truth_pub = bus.publisher(keys.ground_truth)
         self.subscribe(keys.cmd_wheels, WheelCommand, self._on_command)
-        self.subscribe(keys.lockstep_acks, TickAck, self._on_ack)
+        self.subscribe_keyed(keys.lockstep_horizons, Horizon, self._on_horizon)
         self.on(ParticipantChange, self._on_participant)
         self.serve(keys.sim_info, None, self._info)
         self.serve(keys.sim_reset, ResetRequest, self._reset)
@@ -175,36 +222,48 @@ class Simulator(Node):
 
     @property
     def stamp_ns(self) -> int:
-        return self.pacing.stamp_ns(self.steps)
+        return self.timebase.stamp_ns(self.steps)
 
     def run(self) -> None:
         p = self.pacing
-        self.log.info("running: %g Hz physics, %g Hz control, %s", p.physics_hz, p.control_hz, p.describe())
+        self.log.info("running: %g Hz physics, %g Hz control, %s, batches of up to %d ticks",
+                      p.physics_hz, p.control_hz, p.describe(), p.batch_ticks)
         wall_start = time.monotonic()
-        self.publish_state()
+        self.flush()
         while not self.stop.is_set():
             if p.lockstep:
                 self._wait_for_participants()
             if p.realtime_factor > 0:  # in lockstep: an upper bound on the pace
-                self.handle_until(wall_start + self.stamp_ns * 1e-9 / p.realtime_factor)
+                due = wall_start + self.stamp_ns * 1e-9 / p.realtime_factor
+                if due > time.monotonic():
+                    self.flush()  # nobody waits for a tick in an unsent batch
+                self.handle_until(due)
             elif not p.lockstep:
                 self.handle_pending()
             if self.stop.is_set():
                 break
             self.advance()
+        self.flush()
         self.log.info("stopped at tick %d, sim time %.3f s", self.tick, self.stamp_ns * 1e-9)
 
     def advance(self) -> None:
-        """One control period: apply the command, step the physics, publish the new state."""
+        """One control period: apply the command, step the physics, record the new state
+        (published when the batch is full or the sim is about to wait)."""
         self._apply_command()
-        self.physics.step(self.pacing.steps_per_tick)
-        self.steps += self.pacing.steps_per_tick
+        steps = self.timebase.steps_per_tick
+        self.physics.step(steps)
+        self.steps += steps
         self.tick += 1
-        self.publish_state()
+        self.record()
+        if len(self.rows) >= self.pacing.batch_ticks:
+            self.flush()
 
     def _wait_for_participants(self) -> None:
         self.handle_pending()
         stamp = self.stamp_ns
+        if not self.barrier.empty and not self.barrier.waiting_for(stamp):
+            return  # promised: step on without a word
+        self.flush()
         deadline = time.monotonic() + self.pacing.lockstep_timeout_s
         repeat_at = time.monotonic() + REPEAT_TICK_AFTER_S
         announced_empty = False
@@ -216,14 +275,14 @@ class Simulator(Node):
                     announced_empty = True
                 deadline = time.monotonic() + self.pacing.lockstep_timeout_s
             else:
-                late = self.barrier.waiting_for(stamp, self.command_stamp_ns)
+                late = self.barrier.waiting_for(stamp)
                 if not late:
                     return
                 if time.monotonic() > repeat_at:
-                    # A state published in the moment a link came up can be missed;
-                    # receivers treat a repeated stamp as no motion.
+                    # A batch published in the moment a link came up can be missed;
+                    # receivers skip a row they already have.
                     self.log.info("lockstep: repeating tick %d for %s", self.tick, ", ".join(late))
-                    self.publish_state()
+                    self.publish_again()
                     repeat_at = time.monotonic() + REPEAT_TICK_AFTER_S
                 if time.monotonic() > deadline:
                     raise LockstepStalled(
@@ -241,39 +300,81 @@ class Simulator(Node):
             self.command_stamp_ns = max(self.command_stamp_ns, command.stamp_ns)
             self.command_received_ns = self.stamp_ns
 
-    def _on_ack(self, ack: TickAck) -> None:
-        self.barrier.ack(ack.participant, ack.stamp_ns, commanded=ack.commanded)
+    def _on_horizon(self, key: str, horizon: Horizon) -> None:
+        name = key.rsplit("/", 1)[-1]  # the sender is named by its key, not its payload
+        if name not in self.barrier.until:
+            # Zenoh keeps order per key, not across keys: a promise can overtake the token
+            # it follows. Keep the newest until the token comes (a stranger's never counts).
+            self.early[name] = horizon
+            return
+        if horizon.commands:
+            self.schedule.add([(c.start_ns, c.left, c.right) for c in horizon.commands], horizon.until_ns)
+            self.commanders.add(name)
+        self.barrier.promise(name, horizon.until_ns)
 
     def _on_participant(self, change: ParticipantChange) -> None:
         if change.alive and self.barrier.join(change.name):
             self.log.info("lockstep participant joined: %s", change.name)
-            # It may have missed the current tick: publish it again (receivers treat a
-            # repeated stamp as no motion).
-            self.publish_state()
+            if change.name in self.early:
+                self._on_horizon(self.keys.lockstep_horizon(change.name), self.early.pop(change.name))
+            # It may have missed the current tick: publish it again (receivers skip a row
+            # they already have).
+            self.publish_again()
         elif not change.alive and self.barrier.leave(change.name):
             self.log.info("lockstep participant left: %s", change.name)
+            if change.name in self.commanders:
+                # Its plan goes with it; the command in force runs into the timeout.
+                self.commanders.discard(change.name)
+                self.schedule.clear()
 
     def _apply_command(self) -> None:
+        stamp = self.stamp_ns
+        scheduled = self.schedule.at(stamp)
+        if scheduled is not None:
+            self.command = WheelCommand(left=scheduled[0], right=scheduled[1], stamp_ns=stamp)
+            self.command_received_ns = stamp
+            self.schedule.forget_before(stamp)
         command = self.command
         timed_out = self.command_timeout_ns and (
-            self.command_received_ns is None or self.stamp_ns - self.command_received_ns > self.command_timeout_ns)
+            self.command_received_ns is None or stamp - self.command_received_ns > self.command_timeout_ns)
         if timed_out and (command.left != 0.0 or command.right != 0.0):
             self.log.warning("no wheel command for %.2f s of sim time: stopping the wheels",
                              self.command_timeout_ns * 1e-9)
             self.command = command = WheelCommand(left=0.0, right=0.0)
         self.physics.set_wheel_rates(command.left, command.right)
+        self.applied = (command.left, command.right)
 
     # -- outputs -----------------------------------------------------------------------
 
-    def publish_state(self) -> None:
-        stamp = self.stamp_ns
+    def record(self) -> None:
+        """The state at the current tick as a row of the next batch."""
         positions, velocities = self.physics.wheel_states()
         x, y, theta, v, omega = self.physics.pose()
+        self.newest = (self.stamp_ns, self.tick, positions, velocities, (x, y, wrap_angle(theta), v, omega),
+                       self.applied, self.physics.contacts())
+        self.rows.add(*self.newest)
+
+    def flush(self) -> None:
+        """Publish the pending rows as one batch, and the newest on the per-tick keys."""
+        if not len(self.rows):
+            return
+        self.state_pub.put(self.rows.batch(self.joint_names))
+        self.rows.clear()
+        self._publish_per_tick()
+
+    def publish_again(self) -> None:
+        """The newest row once more (for a newcomer, or a lost batch): with the rows still
+        pending, or else as a batch of one."""
+        if not len(self.rows):
+            self.rows.add(*self.newest)
+        self.flush()
+
+    def _publish_per_tick(self) -> None:
+        stamp, tick, positions, velocities, (x, y, theta, v, omega), _applied, contacts = self.newest
         self.joint_pub.put(JointStates(stamp_ns=stamp, name=self.joint_names, position=positions, velocity=velocities))
-        self.truth_pub.put(GroundTruth(stamp_ns=stamp, x=x, y=y, theta=wrap_angle(theta), v=v, omega=omega,
-                                       contacts=self.physics.contacts()))
+        self.truth_pub.put(GroundTruth(stamp_ns=stamp, x=x, y=y, theta=theta, v=v, omega=omega, contacts=contacts))
         # Receivers match these by stamp: Zenoh does not keep order across keys.
-        self.clock_pub.put(Clock(stamp_ns=stamp, tick=self.tick))
+        self.clock_pub.put(Clock(stamp_ns=stamp, tick=tick))
 
     # -- queries -----------------------------------------------------------------------
 
