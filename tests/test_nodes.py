@@ -149,20 +149,20 @@ def test_the_controller_sends_its_promise_again_when_the_sim_repeats_a_tick(bus)
     assert [p.until_ns for p in promises(bus)] == [stamp(1), stamp(1)]
 
 
-def test_closed_loop_plans_each_period_on_the_odometry_one_period_before(bus):
+def test_closed_loop_decides_each_period_on_the_odometry_one_period_before_while_the_sim_steps(bus):
     node = controller(bus, CLOSED_LOOP, control_period=6)
     bus.query(KEYS.controller_goals, GoalsRequest(goals=[Goal(x=1.0, y=0.0)]))
     node.handle_pending()
     bus.put(KEYS.odom_batch, odometry(list(range(0, 7))))
     sim_at(node, bus, 0)
-    first = promises(bus)[-1]
-    assert first.until_ns == stamp(6) and first.commands[0].left > 0  # a whole period, driving
+    # [0, 6) on the newest pose (none older), and [6, 12) on tick 0's: two periods ahead.
+    first, second = promises(bus)
+    assert (first.until_ns, second.until_ns) == (stamp(6), stamp(12)) and first.commands[0].left > 0
+    assert second.wake_ns == stamp(6)  # the odometry the next period needs: publish it at once
     sim_at(node, bus, *range(1, 7))
-    assert promises(bus)[-1].until_ns == stamp(12)  # planned on odometry of tick 6 - 6 = 0
+    assert promises(bus)[-1].until_ns == stamp(18)  # [12, 18) on tick 6's odometry
     sim_at(node, bus, *range(7, 13))
-    assert promises(bus)[-1].until_ns == stamp(18)  # tick 12's plan used tick 6's odometry
-    sim_at(node, bus, *range(13, 19))
-    assert promises(bus)[-1].until_ns == stamp(18)  # tick 18 needs tick 12's odometry: not there yet
+    assert promises(bus)[-1].until_ns == stamp(18)  # [18, 24) needs tick 12's odometry: not there yet
     bus.put(KEYS.odom_batch, odometry(list(range(7, 19))))
     node.handle_pending()
     node.after_event()

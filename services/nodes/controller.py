@@ -134,8 +134,16 @@ class ControllerService(Node):
                 self.newest_odom = odom
 
     def after_event(self) -> None:
-        while self.next_tick is not None and self.next_tick <= self.sim_tick and self._plan():
+        while self.next_tick is not None and self._may_plan() and self._plan():
             pass
+
+    def _may_plan(self) -> bool:
+        """Open loop and idle: when the sim has reached our promise. Closed loop: as soon
+        as the odometry the next period needs can be there (one period before it), so
+        that the next period is decided while the sim steps this one."""
+        if self.executor.mode == CLOSED_LOOP and not self.executor.idle:
+            return self.next_tick - self.control_period <= self.sim_tick
+        return self.next_tick <= self.sim_tick
 
     # -- deciding ahead ----------------------------------------------------------------------
 
@@ -159,8 +167,12 @@ class ControllerService(Node):
                 if self.executor.idle or ticks >= OPEN_LOOP_LOOKAHEAD_TICKS:
                     break
         self.next_tick = start + ticks
+        wake = None
+        if self.executor.mode == CLOSED_LOOP and not self.executor.idle:
+            wake = self.timebase.tick_stamp_ns(self.next_tick - self.control_period)  # the odometry we need next
         self.lockstep.promise(self.timebase.tick_stamp_ns(self.next_tick),
-                              [CommandSegment(start_ns=s, left=left, right=right) for s, left, right in segments])
+                              [CommandSegment(start_ns=s, left=left, right=right) for s, left, right in segments],
+                              wake_ns=wake)
         return True
 
     def _step(self, tick: int, pose: tuple[float, float, float] | None) -> tuple[int, float, float]:

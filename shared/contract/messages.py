@@ -259,6 +259,9 @@ class Horizon(Message):
 
     until_ns: StampNs
     commands: list[CommandSegment] = []
+    # "publish the state as soon as you reach this stamp": what the participant needs next
+    # to decide further ahead (a closed-loop controller: the odometry one period on)
+    wake_ns: StampNs | None = None
 
 
 def state_rows(batch: StateBatch) -> list[tuple[Clock, JointStates, GroundTruth]]:

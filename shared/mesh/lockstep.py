@@ -75,10 +75,12 @@ class LockstepParticipant:
         bus.settle()
         bus.declare_token(keys.lockstep_participant(name))
 
-    def promise(self, until_ns: int, commands: list[CommandSegment] | None = None) -> None:
+    def promise(self, until_ns: int, commands: list[CommandSegment] | None = None, *,
+                wake_ns: int | None = None) -> None:
         """Nothing more from us for the ticks stamped before `until_ns`; `commands`: the
-        wheel rates of those ticks, from each segment's start on."""
-        self._last = Horizon(until_ns=until_ns, commands=commands or [])
+        wheel rates of those ticks, from each segment's start on; `wake_ns`: a stamp whose
+        state we want as soon as the sim has it (to decide further ahead)."""
+        self._last = Horizon(until_ns=until_ns, commands=commands or [], wake_ns=wake_ns)
         self._horizon.put(self._last)
 
     def answer_repeat(self) -> None:

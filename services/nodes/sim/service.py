@@ -200,6 +200,7 @@ class Simulator(Node):
         self.schedule = CommandSchedule()
         self.commanders: set[str] = set()  # participants whose promises carry commands
         self.early: dict[str, Horizon] = {}  # promises that came before their participant's token
+        self.wake: dict[str, int] = {}  # participant -> the stamp whose state it wants as soon as it is there
         self.rows = _Rows()
         self.newest: tuple | None = None  # the newest row, for publishing it again
         self.applied = (0.0, 0.0)  # the wheel rates of the step that ends at the next row
@@ -255,8 +256,15 @@ class Simulator(Node):
         self.steps += steps
         self.tick += 1
         self.record()
-        if len(self.rows) >= self.pacing.batch_ticks:
+        if len(self.rows) >= self.pacing.batch_ticks or self._woken():
             self.flush()
+
+    def _woken(self) -> bool:
+        """Has the sim reached a stamp a participant wants the state of at once?"""
+        reached = [name for name, stamp in self.wake.items() if stamp <= self.stamp_ns]
+        for name in reached:
+            del self.wake[name]
+        return bool(reached)
 
     def _wait_for_participants(self) -> None:
         self.handle_pending()
@@ -310,6 +318,8 @@ class Simulator(Node):
         if horizon.commands:
             self.schedule.add([(c.start_ns, c.left, c.right) for c in horizon.commands], horizon.until_ns)
             self.commanders.add(name)
+        if horizon.wake_ns is not None and horizon.wake_ns > self.stamp_ns:
+            self.wake[name] = horizon.wake_ns
         self.barrier.promise(name, horizon.until_ns)
 
     def _on_participant(self, change: ParticipantChange) -> None:
@@ -322,6 +332,7 @@ class Simulator(Node):
             self.publish_again()
         elif not change.alive and self.barrier.leave(change.name):
             self.log.info("lockstep participant left: %s", change.name)
+            self.wake.pop(change.name, None)
             if change.name in self.commanders:
                 # Its plan goes with it; the command in force runs into the timeout.
                 self.commanders.discard(change.name)
