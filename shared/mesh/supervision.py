@@ -263,6 +263,7 @@ class ServiceMesh:
 
     def stop(self) -> dict[str, int]:
         """Stop in an order that lets each finish its work (the sim last); exit statuses."""
+        self.stop_event.set()  # the watchdog ends: these exits are ours
         statuses = {}
         if self.bus is not None:
             self.bus.close()

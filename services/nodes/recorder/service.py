@@ -67,23 +67,25 @@ def run(args: argparse.Namespace) -> int:
 
 @dataclass
 class _Columns:
-    """Rows waiting to be sent for one entity: sim stamps and per-component values, in
-    the chunks they came in (a batch's columns, or single rows)."""
+    """Rows waiting to be sent for one entity: sim stamps and per-component values, kept as
+    plain lists and turned into arrays once per flush (batches can be a few rows long)."""
 
-    stamps: list = field(default_factory=list)
+    stamps: list[int] = field(default_factory=list)
     values: dict[str, list] = field(default_factory=dict)
 
     def add(self, stamp_ns: int, **values) -> None:
-        self.extend([stamp_ns], **{name: [value] for name, value in values.items()})
-
-    def extend(self, stamps, **values) -> None:
-        self.stamps.append(np.asarray(stamps, dtype=np.int64))
+        self.stamps.append(stamp_ns)
         for name, value in values.items():
-            self.values.setdefault(name, []).append(np.asarray(value))
+            self.values.setdefault(name, []).append(value)
+
+    def extend(self, stamps: list[int], **values: list) -> None:
+        self.stamps.extend(stamps)
+        for name, value in values.items():
+            self.values.setdefault(name, []).extend(value)
 
     def take(self) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        stamps = np.concatenate(self.stamps)
-        values = {name: np.concatenate(chunks) for name, chunks in self.values.items()}
+        stamps = np.asarray(self.stamps, dtype=np.int64)
+        values = {name: np.asarray(column, dtype=np.float64) for name, column in self.values.items()}
         self.stamps.clear()
         self.values.clear()
         return stamps, values
@@ -100,6 +102,7 @@ class Recorder(Node):
         self.truth: StampedHistory[tuple[float, float, float]] = StampedHistory(ERROR_HISTORY)
         self.odom: StampedHistory[tuple[float, float, float]] = StampedHistory(ERROR_HISTORY)
         self.paths: dict[str, list[tuple[float, float]]] = {"true": [], "estimated": []}
+        self.path_ends: dict[str, tuple[float, float]] = {}  # the last point sent per trajectory
         self.markers: list[Marker] = []
         self.last_action = ""
         self.last_state_ns = -1  # the newest row of the sim's state recorded
@@ -172,20 +175,8 @@ class Recorder(Node):
         return columns
 
     def _poses(self, role: str, stamps: list[int], x: list[float], y: list[float], theta: list[float]) -> None:
-        xs, ys, thetas = np.asarray(x), np.asarray(y), np.asarray(theta)
-        zeros = np.zeros_like(xs)
-        self._columns(f"world/robot/{role}").extend(
-            stamps, translation=np.column_stack([xs, ys, zeros]),
-            quaternion=np.column_stack([zeros, zeros, np.sin(thetas / 2), np.cos(thetas / 2)]))
-        path = self.paths[role]
-        previous = path[-1] if path else (xs[0], ys[0])
-        # One short segment per sample, from the one before: the view's time range draws them all.
-        starts = np.column_stack([np.concatenate([[previous[0]], xs[:-1]]), np.concatenate([[previous[1]], ys[:-1]])])
-        ends = np.column_stack([xs, ys])
-        lift = np.full((len(xs), 1), 0.005)
-        self._columns(f"world/trajectory/{role}").extend(
-            stamps, strips=np.stack([np.hstack([starts, lift]), np.hstack([ends, lift])], axis=1))
-        path.extend(zip(x, y, strict=True))
+        self._columns(f"world/robot/{role}").extend(stamps, x=x, y=y, theta=theta)
+        self.paths[role].extend(zip(x, y, strict=True))
 
     def _on_state(self, batch: StateBatch) -> None:
         fresh = [i for i, stamp in enumerate(batch.stamp_ns) if stamp > self.last_state_ns]
@@ -250,12 +241,25 @@ class Recorder(Node):
             stamps, values = columns.take()
             times = [rr.TimeColumn(TIMELINE, duration=stamps.astype("timedelta64[ns]"))]
             if "scalars" in values:
-                data = rr.Scalars.columns(scalars=values["scalars"].astype(np.float64))
-            elif "strips" in values:
-                data = rr.LineStrips3D.columns(strips=values["strips"].astype(np.float32))
+                self.rec.send_columns(entity, indexes=times, columns=rr.Scalars.columns(scalars=values["scalars"]))
             else:
-                data = rr.Transform3D.columns(translation=values["translation"], quaternion=values["quaternion"])
-            self.rec.send_columns(entity, indexes=times, columns=data)
+                self._send_poses(entity.rsplit("/", 1)[-1], times, values["x"], values["y"], values["theta"])
+
+    def _send_poses(self, role: str, times: list, x: np.ndarray, y: np.ndarray, theta: np.ndarray) -> None:
+        """The robot's pose, and one short trajectory segment per sample from the one
+        before (the view's time range draws them all)."""
+        zeros = np.zeros_like(x)
+        self.rec.send_columns(f"world/robot/{role}", indexes=times, columns=rr.Transform3D.columns(
+            translation=np.column_stack([x, y, zeros]),
+            quaternion=np.column_stack([zeros, zeros, np.sin(theta / 2), np.cos(theta / 2)])))
+        previous = self.path_ends.get(role, (x[0], y[0]))
+        self.path_ends[role] = (x[-1], y[-1])
+        lift = np.full_like(x, 0.005)
+        starts = np.column_stack([np.concatenate([[previous[0]], x[:-1]]), np.concatenate([[previous[1]], y[:-1]]),
+                                  lift])
+        ends = np.column_stack([x, y, lift])
+        self.rec.send_columns(f"world/trajectory/{role}", indexes=times, columns=rr.LineStrips3D.columns(
+            strips=np.stack([starts, ends], axis=1).astype(np.float32)))
 
     def write_png(self, path: Path) -> None:
         try:
