@@ -122,7 +122,7 @@ class LockstepWheelDriver:
             if time.monotonic() > deadline:
                 missing = "odometry (is `wheelmesh odometry` running?)" if not behind(self.joints) else "joint states"
                 raise TimeoutError(f"no {missing} for the tick at {stamp * 1e-9:.3f} s")
-            # The sim cannot start the next tick before we acknowledge this one, so
+            # The sim cannot start the next tick before we promise past this one, so
             # everything that arrives meanwhile belongs to this tick.
             event = self._next(timeout=RECOVER_AFTER_S)
             if event is None and self.with_odometry and behind(self.odom):
