@@ -4,6 +4,7 @@ integration tests run the same nodes as real processes."""
 
 from __future__ import annotations
 
+import math
 import threading
 
 import pytest
@@ -313,3 +314,23 @@ def test_the_sim_stops_the_wheels_after_the_command_timeout_and_ignores_a_stale_
     assert abs(bus.last(KEYS.ground_truth).v) < 0.005
     ticks = [tick for batch in bus.published[KEYS.state] for tick in batch.tick]
     assert ticks == list(range(91))  # one row per tick, in batches of at most 30
+
+
+def test_non_finite_rates_never_reach_the_physics_and_huge_ones_are_clamped(bus, sim):
+    bus.put(KEYS.cmd_wheels, WheelCommand(left=float("nan"), right=1.0, stamp_ns=sim.stamp_ns))
+    bus.put(KEYS.cmd_wheels, WheelCommand(left=float("inf"), right=float("-inf"), stamp_ns=sim.stamp_ns))
+    bus.set_token(KEYS.lockstep_participant("controller"), True)
+    bus.put(KEYS.lockstep_horizon("controller"), Horizon(until_ns=stamp(30), commands=[
+        CommandSegment(start_ns=stamp(0), left=float("nan"), right=0.0)]))
+    sim.handle_pending()
+    refused_promise = f"{KEYS.lockstep_horizon('controller')} (non-finite rates)"
+    assert bus.malformed == {"cmd/wheels (non-finite)": 2, refused_promise: 1}
+    assert sim.barrier.waiting_for(sim.stamp_ns) == ["controller"]  # the refused promise promised nothing
+    bus.put(KEYS.cmd_wheels, WheelCommand(left=1e308, right=-1e308, stamp_ns=sim.stamp_ns))
+    sim.handle_pending()
+    for _ in range(30):
+        sim.advance()
+    sim.flush()
+    last = bus.published[KEYS.state][-1]
+    assert (last.command_left[-1], last.command_right[-1]) == (20.0, -20.0)  # --max-wheel-rate
+    assert all(math.isfinite(v) for v in (last.x[-1], last.y[-1], last.theta[-1]))

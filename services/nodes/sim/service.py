@@ -42,6 +42,7 @@ from shared.contract.messages import (
 from shared.contract.params import NOMINAL_RADIUS, NOMINAL_SEPARATION
 from shared.core.barrier import CommandSchedule, LockstepBarrier
 from shared.core.kinematics import wrap_angle
+from shared.core.limits import WheelLimits
 from shared.core.timebase import Timebase
 from shared.mesh.bus import BadRequest, Bus
 from shared.mesh.service import ConfigError, Node, ServiceContext, add_service_arguments
@@ -147,6 +148,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help="stop the wheels after this many sim seconds without a command; 0 disables")
     sim.add_argument("--batch", type=int, default=defaults.batch_ticks,
                      help="ticks per `state` batch, at most (a batch also goes out whenever the sim waits)")
+    sim.add_argument("--max-wheel-rate", type=float, default=WheelLimits.max_rate,
+                     help="rad/s: every command is clamped to it (nan: no limit)")
+    sim.add_argument("--max-wheel-acceleration", type=float, default=WheelLimits.max_acceleration,
+                     help="rad/s^2 (default nan: no limit)")
     truth = parser.add_argument_group("the robot's true geometry (never read by the estimators)")
     truth.add_argument("--true-radius-left", type=float, default=NOMINAL_RADIUS, help="m")
     truth.add_argument("--true-radius-right", type=float, default=NOMINAL_RADIUS, help="m")
@@ -165,10 +170,15 @@ def run(args: argparse.Namespace) -> int:
         robot.validate()
     except ValueError as exc:
         raise ConfigError(f"true robot: {exc}") from exc
+    limits = WheelLimits(args.max_wheel_rate, args.max_wheel_acceleration)
+    try:
+        limits.validate()
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from exc
     with ServiceContext(args, "sim", hub=True) as ctx:
         simulator = Simulator(ctx.bus, ctx.keys, ctx.stop, pacing,
                               lambda: Physics(robot, physics_hz=pacing.physics_hz, gui=args.gui, world=args.world),
-                              world=args.world)
+                              world=args.world, limits=limits)
         try:
             simulator.run()
         except LockstepStalled as exc:
@@ -181,10 +191,12 @@ def run(args: argparse.Namespace) -> int:
 
 class Simulator(Node):
     def __init__(self, bus: Bus, keys: Keys, stop: threading.Event, pacing: Pacing,
-                 new_physics: Callable[[], Physics], *, world: str = DEFAULT_WORLD):
+                 new_physics: Callable[[], Physics], *, world: str = DEFAULT_WORLD,
+                 limits: WheelLimits | None = None):
         super().__init__("sim", bus, keys, stop)
         self.pacing = pacing
         self.timebase = pacing.timebase
+        self.limits = limits or WheelLimits()
         self.world = world
         self.new_physics = new_physics
         self.physics = new_physics()
@@ -302,6 +314,9 @@ class Simulator(Node):
     # -- inputs ------------------------------------------------------------------------
 
     def _on_command(self, command: WheelCommand) -> None:
+        if not (math.isfinite(command.left) and math.isfinite(command.right)):
+            self.bus.count_malformed("cmd/wheels (non-finite)", f"rates ({command.left}, {command.right}) refused")
+            return
         # A late command for an older tick must not win; unstamped (0) ones always do.
         if command.stamp_ns >= self.command_stamp_ns or command.stamp_ns == 0:
             self.command = command
@@ -314,6 +329,9 @@ class Simulator(Node):
             # Zenoh keeps order per key, not across keys: a promise can overtake the token
             # it follows. Keep the newest until the token comes (a stranger's never counts).
             self.early[name] = horizon
+            return
+        if not all(math.isfinite(c.left) and math.isfinite(c.right) for c in horizon.commands):
+            self.bus.count_malformed(f"{key} (non-finite rates)", f"a promise of {name} refused whole")
             return
         if horizon.commands:
             self.schedule.add([(c.start_ns, c.left, c.right) for c in horizon.commands], horizon.until_ns)
@@ -352,8 +370,9 @@ class Simulator(Node):
             self.log.warning("no wheel command for %.2f s of sim time: stopping the wheels",
                              self.command_timeout_ns * 1e-9)
             self.command = command = WheelCommand(left=0.0, right=0.0)
-        self.physics.set_wheel_rates(command.left, command.right)
-        self.applied = (command.left, command.right)
+        self.applied = self.limits.apply(self.applied, (command.left, command.right),
+                                         self.timebase.steps_per_tick / self.pacing.physics_hz)
+        self.physics.set_wheel_rates(*self.applied)
 
     # -- outputs -----------------------------------------------------------------------
 
@@ -416,6 +435,7 @@ class Simulator(Node):
             self.physics = self.new_physics()
         self.physics.place(request.x, request.y, request.theta)
         self.command = WheelCommand(left=0.0, right=0.0)
+        self.applied = (0.0, 0.0)  # placed at rest
         self.log.info("robot placed at (%.3f, %.3f, %.3f)", request.x, request.y, request.theta)
         x, y, theta, _v, _omega = self.physics.pose()
         return ResetReply(stamp_ns=self.stamp_ns, x=x, y=y, theta=theta)
