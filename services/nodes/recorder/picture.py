@@ -1,19 +1,54 @@
-"""A static top-down picture of a run: true vs estimated trajectory, markers, boxes.
+"""A static picture of a run for people without the viewer (matplotlib, Agg backend).
 
-Drawn with Pillow (already installed with rerun-sdk), so it needs no plotting library.
+Left: the course from above in metres, the boxes labelled, the true trajectory (green)
+under the odometry estimate (orange, dashed), the markers recorded after each drive at
+their odometry poses, and an inset on the start corner, where the two separate (the
+whole-course scale cannot show a few millimetres). Right: per lap, the odometry error
+and the true robot's distance from its start. The title names the run, the mode, the
+laps and the final figures.
 """
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
-from PIL import Image, ImageDraw, ImageFont
+import matplotlib
 
-from services.nodes.recorder.scene import ESTIMATED_COLOR, MARKER_COLOR, TRUE_COLOR
-from shared.contract.messages import Marker, SimInfo
+matplotlib.use("Agg")  # no display: render to a file
+import matplotlib.pyplot as plt  # noqa: E402  (after choosing the backend)
+from matplotlib.patches import Rectangle  # noqa: E402
 
-SIZE = (1000, 1000)  # px
-MARGIN = 60  # px
+from services.nodes.recorder.scene import BOX_COLOR, ESTIMATED_COLOR, MARKER_COLOR, TRUE_COLOR  # noqa: E402
+from shared.contract.course import LAP_LEGS, parse_leg_label  # noqa: E402
+from shared.contract.messages import Marker, SimInfo  # noqa: E402
+
+START_LABEL, END_LABEL = "mission start", "mission end"
+INSET_HALF_WIDTH = 0.06  # m around the start: the open loop drifts 7 mm a lap
+
+
+def _rgb(color: tuple[int, int, int]) -> tuple[float, float, float]:
+    return tuple(c / 255 for c in color)
+
+
+def lap_figures(markers: list[Marker]) -> list[tuple[int, float, float]]:
+    """(lap, odometry error m, true distance from the start m) at the end of each lap."""
+    start = next((m.truth for m in markers if m.label == START_LABEL and m.truth), None)
+    rows = []
+    for marker in markers:
+        leg = parse_leg_label(marker.label)
+        if leg and leg[1] == len(LAP_LEGS) and marker.odom and marker.truth:
+            error = math.hypot(marker.odom.x - marker.truth.x, marker.odom.y - marker.truth.y)
+            origin = start or marker.truth
+            rows.append((leg[0], error, math.hypot(marker.truth.x - origin.x, marker.truth.y - origin.y)))
+    return rows
+
+
+def _mission_ends(markers: list[Marker]) -> tuple[Marker, Marker] | None:
+    """The markers of the mission's first and last instant (what summary.json is made of)."""
+    start = next((m for m in markers if m.label == START_LABEL and m.truth and m.odom), None)
+    end = next((m for m in reversed(markers) if m.label == END_LABEL and m.truth and m.odom), None)
+    return None if start is None or end is None else (start, end)
 
 
 def draw_trajectories(
@@ -22,45 +57,87 @@ def draw_trajectories(
     estimated_path: list[tuple[float, float]],
     markers: list[Marker],
     info: SimInfo | None,
+    *,
+    run_id: str = "",
+    mode: str = "",
 ) -> None:
-    points = true_path + estimated_path
-    if info is not None:
-        points += list(info.course)
-        for box in info.boxes:
-            points += [(box.center[0] - box.size[0] / 2, box.center[1] - box.size[1] / 2),
-                       (box.center[0] + box.size[0] / 2, box.center[1] + box.size[1] / 2)]
-    if not points:
-        points = [(0.0, 0.0)]
-    xs, ys = [p[0] for p in points], [p[1] for p in points]
-    span = max(max(xs) - min(xs), max(ys) - min(ys), 0.5) * 1.1
-    cx, cy = (min(xs) + max(xs)) / 2, (min(ys) + max(ys)) / 2
-    scale = (SIZE[0] - 2 * MARGIN) / span
+    laps = lap_figures(markers)
+    figure, (course, per_lap) = plt.subplots(1, 2, figsize=(14, 7), gridspec_kw={"width_ratios": [3, 2]})
+    _draw_course(course, true_path, estimated_path, markers, info)
+    _draw_laps(per_lap, laps)
+    title = f"wheelmesh run {run_id}" if run_id else "wheelmesh run"
+    if mode:
+        title += f" - {mode}"
+    if laps:
+        title += f", {len(laps)} lap{'s' if len(laps) != 1 else ''}"
+    ends = _mission_ends(markers)
+    if ends is not None:
+        start, end = ends
+        title += (f"\nrobot ended {math.hypot(end.truth.x - start.truth.x, end.truth.y - start.truth.y):.4f} m "
+                  f"from its start; odometry ended {math.hypot(end.odom.x - end.truth.x, end.odom.y - end.truth.y):.4f}"
+                  " m from the truth")
+    figure.suptitle(title)
+    figure.tight_layout()
+    figure.savefig(path, dpi=100)
+    plt.close(figure)
 
-    def px(x: float, y: float) -> tuple[float, float]:  # world (y up) -> image (y down)
-        return SIZE[0] / 2 + (x - cx) * scale, SIZE[1] / 2 - (y - cy) * scale
 
-    image = Image.new("RGB", SIZE, (250, 250, 247))
-    draw = ImageDraw.Draw(image)
-    font = ImageFont.load_default()
+def _draw_course(axes, true_path, estimated_path, markers: list[Marker], info: SimInfo | None) -> None:
     if info is not None:
         for box in info.boxes:
-            x0, y0 = px(box.center[0] - box.size[0] / 2, box.center[1] + box.size[1] / 2)
-            x1, y1 = px(box.center[0] + box.size[0] / 2, box.center[1] - box.size[1] / 2)
-            draw.rectangle((x0, y0, x1, y1), fill=(215, 165, 100), outline=(150, 100, 40))
-        course = [px(x, y) for x, y in info.course]
-        draw.line(course + course[:1], fill=(190, 190, 190), width=1)
-    # The truth drawn wider underneath, so both show where they overlap.
-    for trajectory, color, width in ((true_path, TRUE_COLOR, 5), (estimated_path, ESTIMATED_COLOR, 2)):
-        if len(trajectory) > 1:
-            draw.line([px(x, y) for x, y in trajectory], fill=color, width=width)
-    for marker in markers:
-        if marker.odom is not None:
-            x, y = px(marker.odom.x, marker.odom.y)
-            draw.ellipse((x - 4, y - 4, x + 4, y + 4), fill=MARKER_COLOR)
-    draw.text((MARGIN, 20), "true trajectory", fill=TRUE_COLOR, font=font)
-    draw.text((MARGIN + 140, 20), "odometry estimate", fill=ESTIMATED_COLOR, font=font)
-    draw.text((MARGIN + 300, 20), f"markers ({len(markers)}, at odometry)", fill=MARKER_COLOR, font=font)
-    metre = scale
-    draw.line((MARGIN, SIZE[1] - 30, MARGIN + metre, SIZE[1] - 30), fill=(60, 60, 60), width=2)
-    draw.text((MARGIN, SIZE[1] - 25), "1 m", fill=(60, 60, 60), font=font)
-    image.save(path)
+            (cx, cy, _), (sx, sy, _) = box.center, box.size
+            axes.add_patch(Rectangle((cx - sx / 2, cy - sy / 2), sx, sy, color=_rgb(BOX_COLOR), alpha=0.7))
+            axes.annotate(box.name, (cx, cy), ha="center", va="center", fontsize=8)
+        corners = list(info.course) + list(info.course[:1])
+        axes.plot(*zip(*corners, strict=True), color="0.6", linestyle=":", linewidth=1, label="course")
+    for target, widths in ((axes, (2.5, 1.2)), (_inset(axes, true_path), (1.0, 0.7))):
+        if target is None:
+            continue
+        if true_path:
+            target.plot(*zip(*true_path, strict=True), color=_rgb(TRUE_COLOR), linewidth=widths[0], label="truth")
+        if estimated_path:
+            target.plot(*zip(*estimated_path, strict=True), color=_rgb(ESTIMATED_COLOR), linewidth=widths[1],
+                        linestyle="--", label="odometry estimate")
+    drives = [m for m in markers if m.odom is not None and m.label not in (START_LABEL, END_LABEL)]
+    if drives:
+        axes.scatter([m.odom.x for m in drives], [m.odom.y for m in drives], s=14, color=_rgb(MARKER_COLOR),
+                     zorder=3, label=f"markers after each drive ({len(drives)}, at odometry)")
+    axes.set_aspect("equal")
+    axes.set_xlabel("x (m)")
+    axes.set_ylabel("y (m)")
+    axes.grid(True, linewidth=0.3)
+    axes.legend(loc="upper center", bbox_to_anchor=(0.5, -0.09), ncol=2, fontsize=8)
+    axes.set_title("the course from above")
+
+
+def _inset(axes, true_path):
+    """A zoom on the start corner: truth and estimate a few millimetres apart."""
+    if not true_path:
+        return None
+    x0, y0 = true_path[0]
+    inset = axes.inset_axes([0.1, 0.32, 0.3, 0.3])  # inside the rectangle, clear of the boxes
+    inset.set_xlim(x0 - INSET_HALF_WIDTH, x0 + INSET_HALF_WIDTH)
+    inset.set_ylim(y0 - INSET_HALF_WIDTH, y0 + INSET_HALF_WIDTH)
+    inset.set_aspect("equal")
+    inset.set_title(f"the start corner, {2 * INSET_HALF_WIDTH * 100:.0f} cm wide", fontsize=8)
+    inset.tick_params(labelsize=7)
+    inset.grid(True, linewidth=0.3)
+    axes.indicate_inset_zoom(inset, edgecolor="0.4")
+    return inset
+
+
+def _draw_laps(axes, laps: list[tuple[int, float, float]]) -> None:
+    axes.set_title("at the end of each lap")
+    axes.set_xlabel("lap")
+    axes.set_ylabel("mm")
+    if not laps:
+        axes.text(0.5, 0.5, "no lap completed", ha="center", va="center", transform=axes.transAxes)
+        return
+    numbers = [lap for lap, _, _ in laps]
+    axes.plot(numbers, [error * 1000 for _, error, _ in laps], marker="o", color=_rgb(ESTIMATED_COLOR),
+              label="odometry error")
+    axes.plot(numbers, [distance * 1000 for _, _, distance in laps], marker="s", color=_rgb(TRUE_COLOR),
+              label="true robot's distance from its start")
+    axes.set_xticks(numbers)
+    axes.grid(True, linewidth=0.3)
+    axes.legend(fontsize=8)

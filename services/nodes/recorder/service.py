@@ -121,7 +121,9 @@ class Recorder(Node):
         }
 
         path.parent.mkdir(parents=True, exist_ok=True)
-        self.rec = rr.RecordingStream("wheelmesh", recording_id=f"{keys.robot}-{int(time.time())}")
+        self.run_id = f"{keys.robot}-{int(time.time())}"
+        self.mode = ""  # the controller's, from its status
+        self.rec = rr.RecordingStream("wheelmesh", recording_id=self.run_id)
         sinks = [rr.FileSink(str(path))]
         if serve:
             sinks.append(rr.GrpcServerSink())
@@ -216,6 +218,7 @@ class Recorder(Node):
     def _on_status(self, m: ControllerStatus) -> None:
         self._scalar("plots/controller/queue_length", m.stamp_ns, m.queue_length)
         self._scalar("plots/controller/goals_done", m.stamp_ns, m.goals_done)
+        self.mode = m.mode
         if m.current_action != self.last_action:
             self.last_action = m.current_action
             self.rec.set_time(TIMELINE, duration=np.timedelta64(m.stamp_ns, "ns"))
@@ -263,7 +266,8 @@ class Recorder(Node):
 
     def write_png(self, path: Path) -> None:
         try:
-            draw_trajectories(path, self.paths["true"], self.paths["estimated"], self.markers, self.info)
+            draw_trajectories(path, self.paths["true"], self.paths["estimated"], self.markers, self.info,
+                              run_id=self.run_id, mode=self.mode)
             self.log.info("picture written: %s", path)
         except OSError as exc:
             self.log.error("could not write %s: %s", path, exc)
