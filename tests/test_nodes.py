@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 import threading
 
+import msgspec
 import pytest
 
 from services.nodes.controller import OPEN_LOOP_LOOKAHEAD_TICKS, ControllerService
@@ -334,3 +335,10 @@ def test_non_finite_rates_never_reach_the_physics_and_huge_ones_are_clamped(bus,
     last = bus.published[KEYS.state][-1]
     assert (last.command_left[-1], last.command_right[-1]) == (20.0, -20.0)  # --max-wheel-rate
     assert all(math.isfinite(v) for v in (last.x[-1], last.y[-1], last.theta[-1]))
+
+
+def test_a_stamp_no_int64_holds_is_refused_where_it_enters(bus, tmp_path):
+    node = MarkerService(bus, KEYS, threading.Event(), tmp_path / "markers.jsonl", [])
+    bus.put_bytes(KEYS.state, msgspec.msgpack.encode({**msgspec.structs.asdict(state([0])), "stamp_ns": [2**63]}))
+    node.handle_pending()
+    assert bus.malformed == {KEYS.state: 1} and node.truth.latest_stamp is None

@@ -36,10 +36,12 @@ from conftest import LocalMesh, wait_for
 pytestmark = pytest.mark.integration
 
 
-def rows_per_entity(path: Path) -> Counter[str]:
+def rows_per_entity(path: Path, *, temporal: bool = False) -> Counter[str]:
+    """Rows per entity; `temporal`: only those on a timeline (not the static styling)."""
     rows: Counter[str] = Counter()
     for chunk in rc.RrdReader(path).stream():
-        rows[chunk.entity_path] += chunk.num_rows
+        if not (temporal and chunk.is_static):
+            rows[chunk.entity_path] += chunk.num_rows
     return rows
 
 
@@ -102,8 +104,9 @@ def test_recording_holds_every_sample_and_the_last_pose_and_verifies(mesh: Local
                    "/plots/error/position_m", "/plots/wheels/left/commanded", "/plots/wheels/left/measured"):
         assert rows[entity] > 0, entity
     # One trajectory sample per row of the batches, at exactly the instants the test saw.
-    assert rows["/world/trajectory/estimated"] == rows["/world/robot/estimated"] == len(odoms) > 300
-    assert rows["/world/trajectory/true"] == rows["/world/robot/true"] == len(truths)
+    timed = rows_per_entity(rrd, temporal=True)
+    assert timed["/world/trajectory/estimated"] == timed["/world/robot/estimated"] == len(odoms) > 300
+    assert timed["/world/trajectory/true"] == timed["/world/robot/true"] == len(truths)
     assert sorted(stamps_of(rrd, "/world/trajectory/estimated")) == sorted(m.stamp_ns for m in odoms)
     assert sorted(stamps_of(rrd, "/world/trajectory/true")) == sorted(truths)
     assert end.odom.stamp_ns == max(m.stamp_ns for m in odoms)

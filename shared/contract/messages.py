@@ -14,7 +14,8 @@ from typing import Annotated
 
 import msgspec
 
-StampNs = Annotated[int, msgspec.Meta(ge=0, description="sim time, integer nanoseconds")]
+# At most 2^63 - 1 (292 years of sim time): every receiver can hold a stamp in an int64.
+StampNs = Annotated[int, msgspec.Meta(ge=0, le=2**63 - 1, description="sim time, integer nanoseconds")]
 
 
 class Message(msgspec.Struct, forbid_unknown_fields=False):
@@ -57,7 +58,7 @@ class StateBatch(Message):
     earlier batch (the sim publishes its current tick again for a late joiner): a
     consumer skips rows not newer than what it has."""
 
-    stamp_ns: list[int]  # sim time of each row
+    stamp_ns: list[StampNs]  # sim time of each row
     tick: list[int]
     joints: list[str]  # the two wheel joints, in the order of the columns below
     left_position: list[float]  # rad, continuous
@@ -101,7 +102,7 @@ class Odometry(Message):
 class OdometryBatch(Message):
     """The odometry of one StateBatch's rows, in columns (see Odometry for the fields)."""
 
-    stamp_ns: list[int]
+    stamp_ns: list[StampNs]
     x: list[float]
     y: list[float]
     theta: list[float]  # rad, [-pi, pi)

@@ -52,6 +52,8 @@ def log_robots(rec: rr.RecordingStream) -> None:
                 colors=[color], fill_mode="solid"), static=True)
         rec.log(f"world/robot/{role}/heading", rr.Arrows3D(origins=[(0, 0, 0.09)], vectors=[(0.25, 0, 0)],
                 colors=[color]), static=True)
+        # The trajectories' style, once: their strips arrive as columns without it.
+        rec.log(f"world/trajectory/{role}", rr.LineStrips3D.from_fields(colors=[color], radii=[0.01]), static=True)
 
 
 def log_world(rec: rr.RecordingStream, info: SimInfo) -> None:
