@@ -109,7 +109,3 @@ def write_summary(summary: MissionSummary, run_dir: Path) -> Path:
     path = run_dir / SUMMARY_FILE
     path.write_bytes(msgspec.json.format(msgspec.json.encode(summary), indent=2) + b"\n")
     return path
-
-
-def read_summary(path: Path) -> MissionSummary:
-    return msgspec.json.decode(path.read_bytes(), type=MissionSummary)
