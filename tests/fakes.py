@@ -20,7 +20,7 @@ import msgspec
 import zenoh
 
 from shared.contract.messages import ErrorReply, Message
-from shared.mesh.bus import Bus, Keyed, QueryEvent, RawSample, RequestError, encode
+from shared.mesh.bus import Bus, QueryEvent, RawSample, RequestError, encode
 
 
 class FakePublisher:
@@ -87,27 +87,16 @@ class FakeBus(Bus):
     def publisher(self, key: str, *, must_arrive: bool = True) -> FakePublisher:
         return FakePublisher(self, key)
 
-    def subscribe(self, key: str, message_type: type[Message], handler: Callable[[Any], None]) -> Any:
+    def _subscribe_decoded(self, key: str, message_type: type[Message], deliver: Callable[[str, Any], None]) -> Any:
         decoder = msgspec.msgpack.Decoder(message_type)
 
-        def deliver(sample_key: str, payload: bytes) -> None:
+        def on_put(sample_key: str, payload: bytes) -> None:
             message = self.decode(RawSample(sample_key, payload), decoder)
             if message is not None:
-                handler(message)
+                deliver(sample_key, message)
 
-        self._subscribers.append((zenoh.KeyExpr(key), deliver))
-        return deliver
-
-    def subscribe_keyed(self, key: str, message_type: type[Message], inbox: queue.SimpleQueue) -> Any:
-        decoder = msgspec.msgpack.Decoder(message_type)
-
-        def deliver(sample_key: str, payload: bytes) -> None:
-            message = self.decode(RawSample(sample_key, payload), decoder)
-            if message is not None:
-                inbox.put(Keyed(sample_key, message))
-
-        self._subscribers.append((zenoh.KeyExpr(key), deliver))
-        return deliver
+        self._subscribers.append((zenoh.KeyExpr(key), on_put))
+        return on_put
 
     def subscribe_raw(self, key: str, inbox: queue.SimpleQueue) -> None:
         self._subscribers.append((zenoh.KeyExpr(key), lambda k, payload: inbox.put(RawSample(k, payload))))

@@ -142,16 +142,7 @@ class Bus:
 
     def subscribe(self, key: str, message_type: type[M], handler: Callable[[M], None]) -> Any:
         """Call `handler(message)` on Zenoh's thread for each well-formed sample on `key`."""
-        decoder = msgspec.msgpack.Decoder(message_type)
-
-        def on_sample(sample: zenoh.Sample) -> None:
-            if sample.kind != zenoh.SampleKind.PUT:
-                return
-            message = self.decode(RawSample(str(sample.key_expr), sample.payload.to_bytes()), decoder)
-            if message is not None:
-                handler(message)
-
-        return self._declare(self.session.declare_subscriber(key, on_sample))
+        return self._subscribe_decoded(key, message_type, lambda _key, message: handler(message))
 
     def subscribe_to(self, key: str, message_type: type[M], inbox: queue.SimpleQueue) -> Any:
         """Put each well-formed message on `key` into `inbox` (never blocks)."""
@@ -159,6 +150,11 @@ class Bus:
 
     def subscribe_keyed(self, key: str, message_type: type[M], inbox: queue.SimpleQueue) -> Any:
         """Put each well-formed message on `key` into `inbox` as `Keyed(key, message)`."""
+        return self._subscribe_decoded(key, message_type, lambda sample_key, message: inbox.put(
+            Keyed(sample_key, message)))
+
+    def _subscribe_decoded(self, key: str, message_type: type[M], deliver: Callable[[str, M], None]) -> Any:
+        """`deliver(sample key, message)` on Zenoh's thread for each well-formed sample."""
         decoder = msgspec.msgpack.Decoder(message_type)
 
         def on_sample(sample: zenoh.Sample) -> None:
@@ -167,7 +163,7 @@ class Bus:
             sample_key = str(sample.key_expr)
             message = self.decode(RawSample(sample_key, sample.payload.to_bytes()), decoder)
             if message is not None:
-                inbox.put(Keyed(sample_key, message))
+                deliver(sample_key, message)
 
         return self._declare(self.session.declare_subscriber(key, on_sample))
 
