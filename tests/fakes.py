@@ -20,7 +20,7 @@ import msgspec
 import zenoh
 
 from shared.contract.messages import ErrorReply, Message
-from shared.mesh.bus import Bus, QueryEvent, RawSample, RequestError, encode
+from shared.mesh.bus import Answer, Bus, QueryEvent, RawSample, RequestError, encode
 
 
 class FakePublisher:
@@ -130,6 +130,13 @@ class FakeBus(Bus):
         if responder is None:
             raise RequestError(f"{key}: no reply within {timeout:g} s (is the service running?)")
         return msgspec.msgpack.decode(encode(responder(request)), type=reply_type)
+
+    def request_async(self, key: str, request: Message | None, reply_type: type[Message], inbox: queue.SimpleQueue,
+                      tag: Any, *, timeout: float = 5.0) -> None:
+        try:
+            inbox.put(Answer(tag, message=self.request(key, request, reply_type, timeout=timeout)))
+        except RequestError as exc:
+            inbox.put(Answer(tag, error=str(exc)))
 
     # -- what the test does -----------------------------------------------------------------
 

@@ -12,6 +12,10 @@ sim steps freely up to the promise and looks the rates up by stamp. How far it p
 What it decides ahead it reports when the sim gets there: `controller/status` (on
 change, else twice a sim second) and, after each FORWARD, a `markers/mark` request, as
 the seed's controller called `/mark_position`. Goals arrive on `controller/goals`.
+A mark request never blocks the loop (the sim waits for our promises): it is sent
+without waiting, and one that fails (the marker recorder restarting) is sent again
+until MARK_GIVE_UP_S; the recorder keeps one marker per stamp and label, so a mark
+sent twice is recorded once.
 """
 
 from __future__ import annotations
@@ -40,7 +44,7 @@ from shared.core.goal_executor import CLOSED_LOOP, MODES, OPEN_LOOP, GoalExecuto
 from shared.core.history import StampedHistory
 from shared.core.inverse_kinematics import DRIVE_WHEEL_SPEED, ROTATE_WHEEL_SPEED, GoalError, validate_goal
 from shared.core.timebase import Timebase
-from shared.mesh.bus import BadRequest, Bus, RequestError
+from shared.mesh.bus import Answer, BadRequest, Bus
 from shared.mesh.lockstep import LockstepParticipant, latest_odometry
 from shared.mesh.service import ConfigError, Node, ServiceContext, add_service_arguments
 
@@ -51,6 +55,9 @@ RECENT_ODOM = 600  # odometry rows kept by stamp (10 s at 60 Hz)
 STATUS_PERIOD_NS = 500_000_000  # sim time between status messages when nothing changes
 OPEN_LOOP_LOOKAHEAD_TICKS = 600  # the furthest an open-loop promise reaches (10 s at 60 Hz)
 DEFAULT_CONTROL_PERIOD_TICKS = 6  # closed loop: 10 Hz over 60 Hz state; see the README's Performance section
+MARK_TIMEOUT_S = 15.0  # wall s a mark request waits for its reply (the recorder waits for the poses)
+MARK_RETRY_S = 1.0  # wall s before a failed mark request is sent again
+MARK_GIVE_UP_S = 120.0  # wall s after its first attempt a mark is given up (logged)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -104,6 +111,9 @@ class ControllerService(Node):
         self.last_status_state: tuple | None = None
         self.last_status_ns = 0
         self.status_pub = bus.publisher(keys.controller_status)
+        self.instance = time.time_ns()  # this process (a restarted controller has lost its goals)
+        self.mark_retries: list[tuple[float, MarkRequest, float]] = []  # (due, request, first attempt), wall s
+        self.on(Answer, self._on_mark_answer)
         self.subscribe(keys.state, StateBatch, self._on_state)
         self.subscribe(keys.odom_batch, OdometryBatch, self._on_odometry)
         self.serve(keys.controller_goals, GoalsRequest, self._on_goals)
@@ -136,6 +146,8 @@ class ControllerService(Node):
     def after_event(self) -> None:
         while self.next_tick is not None and self._may_plan() and self._plan():
             pass
+        if self.mark_retries:
+            self._retry_marks()
 
     def _may_plan(self) -> bool:
         """Open loop and idle: when the sim has reached our promise. Closed loop: as soon
@@ -186,7 +198,7 @@ class ControllerService(Node):
             self.reports.append((stamp, ControllerStatus(
                 stamp_ns=stamp, mode=e.mode, queue_length=e.queue_length, current_action=e.current,
                 goals_done=e.goals_done, goals_total=e.goals_total, actions_done=e.actions_done,
-                left=left, right=right)))
+                left=left, right=right, instance=self.instance)))
         self.reports.extend((event.stamp_ns, event) for event in finished)
         return stamp, left, right
 
@@ -233,11 +245,29 @@ class ControllerService(Node):
         self.log.info("%s done (goal %d%s) at %.3f s", event.kind, event.goal_index,
                       f", {event.label}" if event.label else "", event.stamp_ns * 1e-9)
         if event.kind == "FORWARD" and self.mark:
-            try:
-                self.bus.request(self.keys.markers_mark, MarkRequest(stamp_ns=event.stamp_ns, label=event.label),
-                                 Marker, timeout=3.0)
-            except RequestError as exc:
-                self.log.warning("could not record a marker: %s", exc)
+            self._send_mark(MarkRequest(stamp_ns=event.stamp_ns, label=event.label), time.monotonic())
+
+    def _send_mark(self, request: MarkRequest, first_attempt: float) -> None:
+        self.bus.request_async(self.keys.markers_mark, request, Marker, self.inbox, (request, first_attempt),
+                               timeout=MARK_TIMEOUT_S)
+
+    def _on_mark_answer(self, answer: Answer) -> None:
+        request, first_attempt = answer.tag
+        if answer.error is None:
+            return
+        if time.monotonic() - first_attempt > MARK_GIVE_UP_S:
+            self.log.error("marker %r at %.3f s lost: %s", request.label, request.stamp_ns * 1e-9, answer.error)
+            return
+        self.log.warning("marker %r at %.3f s not recorded yet (%s): trying again", request.label,
+                         request.stamp_ns * 1e-9, answer.error)
+        self.mark_retries.append((time.monotonic() + MARK_RETRY_S, request, first_attempt))
+
+    def _retry_marks(self) -> None:
+        now = time.monotonic()
+        due = [(request, first) for at, request, first in self.mark_retries if at <= now]
+        self.mark_retries = [entry for entry in self.mark_retries if entry[0] > now]
+        for request, first_attempt in due:
+            self._send_mark(request, first_attempt)
 
     def _on_goals(self, request: GoalsRequest) -> GoalsReply:
         if not request.goals:
@@ -252,4 +282,4 @@ class ControllerService(Node):
         self.executor.add_goals(request.goals, not_before_ns=request.start_stamp_ns)
         self.log.info("queued %d goal(s); %d in total", len(request.goals), self.executor.goals_total)
         return GoalsReply(accepted=len(request.goals), queue_length=self.executor.queue_length,
-                          goals_total=self.executor.goals_total)
+                          goals_total=self.executor.goals_total, instance=self.instance)

@@ -4,7 +4,10 @@ It keeps the recent true poses (from the sim's `state` batches) and odometry pos
 `odom/batch`) by stamp. `markers/mark` records the odometry and ground-truth poses at the requested sim time
 (default: the latest) with an optional label, appends it to a JSON-lines file, flushes
 and fsyncs before replying, and announces it on `markers/added`. `markers` replies with
-all of them. Restarted, it reloads its file, so nothing is lost.
+all of them. Restarted, it reloads its file, so nothing is lost, and the indices go on;
+the pose streams are cached (shared/mesh/bus.py), so the poses of the last minutes are
+there again. A mark is kept once per stamp and label: one asked again (a retry whose
+first reply was lost) gets the marker recorded the first time.
 """
 
 from __future__ import annotations
@@ -20,13 +23,24 @@ from pathlib import Path
 import msgspec
 
 from shared.contract.keys import Keys
-from shared.contract.messages import Marker, MarkerList, MarkRequest, OdometryBatch, Pose2D, StateBatch
+from shared.contract.messages import (
+    HistoryRequest,
+    Marker,
+    MarkerList,
+    MarkRequest,
+    OdometryBatch,
+    Pose2D,
+    StateBatch,
+)
 from shared.core.history import StampedHistory
-from shared.mesh.bus import BadRequest, Bus, QueryEvent
+from shared.mesh.bus import BadRequest, Bus, QueryEvent, RequestError
 from shared.mesh.service import ConfigError, Node, ServiceContext, add_service_arguments
 
 log = logging.getLogger("wheelmesh.markers")
-WAIT_FOR_POSES_S = 2.0  # wall s a mark waits for the poses of its stamp to arrive
+WAIT_FOR_POSES_S = 10.0  # wall s a mark waits for the poses of its stamp (e.g. an odometry restarting)
+POSE_DEPTH = 20_000  # poses kept per stream: 333 s of sim time at 60 Hz (a restarted odometry catches up on minutes)
+FETCH_RETRY_S = 0.5  # wall s between looks into the publishers' histories for a missing pose
+FETCH_TIMEOUT_S = 1.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -68,8 +82,8 @@ class MarkerService(Node):
         super().__init__("markers", bus, keys, stop)
         self.path = path
         self.markers = markers
-        self.odom: StampedHistory[Pose2D] = StampedHistory()
-        self.truth: StampedHistory[Pose2D] = StampedHistory()
+        self.odom: StampedHistory[Pose2D] = StampedHistory(POSE_DEPTH)
+        self.truth: StampedHistory[Pose2D] = StampedHistory(POSE_DEPTH)
         self.pending: list[_PendingMark] = []
         path.parent.mkdir(parents=True, exist_ok=True)
         self.file = path.open("ab")
@@ -107,6 +121,10 @@ class MarkerService(Node):
                 event.reply_error("no pose received yet: is the simulator or the odometry running?")
                 return
             stamp = max(known)
+        recorded = self._recorded(stamp, request.label)
+        if recorded is not None:
+            event.reply(recorded)
+            return
         self.pending.append(_PendingMark(event, request.label, stamp, time.monotonic() + WAIT_FOR_POSES_S))
 
     def _complete_pending(self) -> None:
@@ -114,6 +132,9 @@ class MarkerService(Node):
         still = []
         now = time.monotonic()
         for mark in self.pending:
+            if now >= mark.next_fetch:
+                self._fetch_missing(mark)
+                mark.next_fetch = now + FETCH_RETRY_S
             complete = mark.stamp_ns in self.odom and mark.stamp_ns in self.truth
             if complete or now > mark.deadline:
                 if not complete:
@@ -124,8 +145,35 @@ class MarkerService(Node):
                 still.append(mark)
         self.pending = still
 
+    def _fetch_missing(self, mark: _PendingMark) -> None:
+        """A pose of the mark's stamp that will not come live any more (the stream is past
+        it: we were restarted, or it fell out of the recent poses) comes from its
+        publisher's history."""
+        for history, key, batch_type in ((self.truth, self.keys.sim_history, StateBatch),
+                                         (self.odom, self.keys.odom_history, OdometryBatch)):
+            newest = history.latest_stamp
+            if mark.stamp_ns in history or newest is None or newest < mark.stamp_ns:
+                continue
+            try:
+                batch = self.bus.request(key, HistoryRequest(after_stamp_ns=mark.stamp_ns - 1, max_rows=1),
+                                         batch_type, timeout=FETCH_TIMEOUT_S)
+            except RequestError as exc:
+                self.log.info("pose at %.3f s not fetched yet: %s", mark.stamp_ns * 1e-9, exc)
+                continue
+            self._add_poses(history, batch)
+
+    def _recorded(self, stamp_ns: int, label: str) -> Marker | None:
+        for marker in reversed(self.markers):
+            if marker.stamp_ns == stamp_ns and marker.label == label:
+                return marker
+        return None
+
     def _record(self, mark: _PendingMark) -> None:
         stamp = mark.stamp_ns
+        recorded = self._recorded(stamp, mark.label)
+        if recorded is not None:  # the same mark asked twice while it waited
+            mark.event.reply(recorded)
+            return
         marker = Marker(index=len(self.markers), stamp_ns=stamp, label=mark.label,
                         odom=self.odom.at_or_before(stamp), truth=self.truth.at_or_before(stamp))
         self.file.write(msgspec.json.encode(marker) + b"\n")
@@ -137,7 +185,7 @@ class MarkerService(Node):
         self.log.info("marker %d at %.3f s %s", marker.index, stamp * 1e-9, mark.label)
 
 
-@dataclass(frozen=True)
+@dataclass
 class _PendingMark:
     """A `markers/mark` query waiting for the poses of its stamp."""
 
@@ -145,3 +193,4 @@ class _PendingMark:
     label: str
     stamp_ns: int
     deadline: float  # wall clock (time.monotonic())
+    next_fetch: float = 0.0  # wall clock: when to look for missing poses in the histories

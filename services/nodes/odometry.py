@@ -7,28 +7,70 @@ newest also on `odom` and `tf/odom/base_link`. It needs nothing from the sim's f
 it is no lockstep participant: a passive consumer (congestion control BLOCK gives the
 back-pressure). Queryables: `odom/reset` (to zero or a given pose, from a given stamp on)
 and `odom/pose` (the latest).
+
+Restarts: with `--checkpoint FILE` it keeps its whole state there (pose, distance, the
+encoder baseline, the newest row, the sim's epoch; at most every CHECKPOINT_PERIOD_S and
+when it stops) and a restarted odometry continues from it: when the first row it gets
+does not follow the checkpoint's (or any row does not follow the one before), it asks
+the sim for the rows in between (`sim/history`, shared/mesh/batch_history.py) and
+integrates them exactly as it would have; rows the sim no longer has are integrated as
+one arc and counted as missed. It keeps its own recent batches for `odom/history`. A new sim epoch (the sim
+restarted: stamps and encoders from zero) keeps the pose and takes the next row as the
+new encoder baseline.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import threading
+import time
+from pathlib import Path
+
+import msgspec
 
 from shared.contract.keys import Keys
-from shared.contract.messages import Odometry, OdometryBatch, ResetRequest, StateBatch, Transform, yaw_to_quaternion
+from shared.contract.messages import (
+    HistoryRequest,
+    Odometry,
+    OdometryBatch,
+    ResetRequest,
+    StateBatch,
+    Transform,
+    yaw_to_quaternion,
+)
 from shared.contract.params import ParamsError, RobotParams, load_params
-from shared.core.kinematics import ArcOdometry
-from shared.mesh.bus import BadRequest, Bus
+from shared.core.kinematics import ArcOdometry, ArcState
+from shared.mesh.batch_history import BatchHistory, fetch_history
+from shared.mesh.bus import BadRequest, Bus, RequestError
 from shared.mesh.service import ConfigError, Node, ServiceContext, add_service_arguments
 
 JOINTS = ("left_wheel_joint", "right_wheel_joint")
+CHECKPOINT_PERIOD_S = 0.05  # wall s between checkpoint writes, at most
+
+
+class Checkpoint(msgspec.Struct):
+    """What a restarted odometry needs to continue exactly (the `--checkpoint` file, JSON)."""
+
+    epoch: int  # the sim run the rows came from
+    last_stamp_ns: int  # the newest row integrated (or skipped by a reset)
+    last_tick: int
+    x: float
+    y: float
+    theta: float  # continuous
+    v: float
+    omega: float
+    distance: float
+    baseline: tuple[int, float, float] | None  # stamp_ns, left, right encoder positions (rad)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_service_arguments(parser)
     parser.add_argument("--params", metavar="FILE.toml|PRESET", default=None,
                         help="believed robot geometry: a calibration file or 'nominal' (default)")
+    parser.add_argument("--checkpoint", type=Path, default=None, metavar="FILE",
+                        help="keep the state here and continue from it when restarted")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -36,49 +78,136 @@ def run(args: argparse.Namespace) -> int:
         params = load_params(args.params)
     except ParamsError as exc:
         raise ConfigError(str(exc)) from exc
+    checkpoint = load_checkpoint(args.checkpoint) if args.checkpoint else None
     with ServiceContext(args, "odometry") as ctx:
-        OdometryService(ctx.bus, ctx.keys, ctx.stop, params).run()
+        OdometryService(ctx.bus, ctx.keys, ctx.stop, params, checkpoint_path=args.checkpoint,
+                        resume=checkpoint).run()
     return 0
 
 
+def load_checkpoint(path: Path) -> Checkpoint | None:
+    """The checkpoint in `path`; None if there is none (a first start)."""
+    try:
+        return msgspec.json.decode(path.read_bytes(), type=Checkpoint)
+    except FileNotFoundError:
+        return None
+    except OSError as exc:
+        raise ConfigError(f"cannot read --checkpoint {path}: {exc.strerror}") from exc
+    except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+        raise ConfigError(f"--checkpoint {path} is not an odometry checkpoint: {exc}") from exc
+
+
 class OdometryService(Node):
-    def __init__(self, bus: Bus, keys: Keys, stop: threading.Event, params: RobotParams):
+    def __init__(self, bus: Bus, keys: Keys, stop: threading.Event, params: RobotParams, *,
+                 checkpoint_path: Path | None = None, resume: Checkpoint | None = None):
         super().__init__("odometry", bus, keys, stop)
         self.odometry = ArcOdometry(params.geometry)
         self.latest: Odometry | None = None
         self.last_stamp_ns = -1  # the newest row integrated (or skipped by a reset)
+        self.last_tick: int | None = None
+        self.epoch: int | None = None  # the sim run of the rows so far
+        self.checkpoint_path = checkpoint_path
+        self.checkpoint_due = 0.0  # wall time (time.monotonic()) of the next checkpoint write
+        self.history = BatchHistory()  # the recent `odom/batch`es, for `odom/history`
+        if resume is not None:
+            self._resume(resume)
         self.odom_pub = bus.publisher(keys.odom)
         self.batch_pub = bus.publisher(keys.odom_batch)
         self.tf_pub = bus.publisher(keys.tf_odom_base_link)
         self.subscribe(keys.state, StateBatch, self._on_state)
         self.serve(keys.odom_reset, ResetRequest, self._reset)
         self.serve(keys.odom_pose, None, self._pose)
+        self.serve(keys.odom_history, HistoryRequest, self.history.answer)
         self.serve_stats()
         g = params.geometry
         self.log.info("geometry: radius_left %.5f m, radius_right %.5f m, separation %.5f m (%s)",
                       g.radius_left, g.radius_right, g.separation, params.method)
 
+    def _resume(self, c: Checkpoint) -> None:
+        self.odometry.restore(ArcState(c.x, c.y, c.theta, c.v, c.omega, c.distance, c.baseline))
+        self.epoch, self.last_stamp_ns, self.last_tick = c.epoch, c.last_stamp_ns, c.last_tick
+        self.log.info("resumed from the checkpoint at sim time %.3f s (tick %d): (%.4f, %.4f, %.4f), %.3f m",
+                      c.last_stamp_ns * 1e-9, c.last_tick, c.x, c.y, self.odometry.heading, c.distance)
+
     def _on_state(self, batch: StateBatch) -> None:
         if batch.joints[:2] != list(JOINTS):
             self.bus.count_malformed("state (wheel joints)", f"joints {batch.joints}, expected {JOINTS}")
             return
+        if batch.epoch != self.epoch:
+            self._new_epoch(batch.epoch)
+        fresh = [i for i, stamp in enumerate(batch.stamp_ns) if stamp > self.last_stamp_ns]
+        if not fresh:
+            return  # rows we have (published again), or from before a reset's stamp
+        if self.last_tick is not None and batch.tick[fresh[0]] > self.last_tick + 1:
+            self._catch_up(batch.stamp_ns[fresh[0]])
         out = OdometryBatch(stamp_ns=[], x=[], y=[], theta=[], v=[], omega=[], distance=[])
+        self._integrate(batch, out)
+        if out.stamp_ns:
+            self.history.add(out)
+            self.batch_pub.put(out)
+            self._publish_latest(out.stamp_ns[-1])
+            if time.monotonic() >= self.checkpoint_due:
+                self._write_checkpoint()
+
+    def _catch_up(self, before_stamp_ns: int) -> None:
+        """Rows are missing before this batch (we were restarted, or a link was down): ask
+        the sim for them; what it no longer has is integrated as one arc, and counted."""
+        try:
+            missed = fetch_history(self.bus, self.keys.sim_history, StateBatch, self.last_stamp_ns, before_stamp_ns)
+        except RequestError as exc:
+            self.log.warning("could not fetch the missing rows: %s", exc)
+            missed = []
+        for batch in missed:
+            out = OdometryBatch(stamp_ns=[], x=[], y=[], theta=[], v=[], omega=[], distance=[])
+            self._integrate(batch, out)
+            if out.stamp_ns:
+                self.history.add(out)
+                self.batch_pub.put(out)
+        self.log.info("caught up on %d row(s) before sim time %.3f s", sum(len(b.stamp_ns) for b in missed),
+                      before_stamp_ns * 1e-9)
+
+    def _integrate(self, batch: StateBatch, out: OdometryBatch) -> None:
+        """Every row of `batch` newer than the newest integrated, into `out`."""
         o = self.odometry
         for i, stamp in enumerate(batch.stamp_ns):
             if stamp <= self.last_stamp_ns:
-                continue  # a row we have (published again), or from before a reset's stamp
+                continue
             left, right = batch.left_position[i], batch.right_position[i]
             if not (math.isfinite(left) and math.isfinite(right)):
                 self.bus.count_malformed("state (non-finite wheel position)", f"({left}, {right}) at {stamp}")
                 continue
-            self.last_stamp_ns = stamp
+            tick = batch.tick[i]
+            if self.last_tick is not None and tick > self.last_tick + 1 and o.has_baseline:
+                self.bus.count_missed("state rows (integrated as one arc)", tick - self.last_tick - 1)
+            self.last_stamp_ns, self.last_tick = stamp, tick
             o.update(stamp, left, right)
             for column, value in ((out.stamp_ns, stamp), (out.x, o.x), (out.y, o.y), (out.theta, o.heading),
                                   (out.v, o.v), (out.omega, o.omega), (out.distance, o.distance)):
                 column.append(value)
-        if out.stamp_ns:
-            self.batch_pub.put(out)
-            self._publish_latest(out.stamp_ns[-1])
+
+    def _new_epoch(self, epoch: int) -> None:
+        if self.epoch is not None:
+            self.log.warning("the simulator restarted (epoch %d, was %d): keeping the pose, encoders from zero",
+                             epoch, self.epoch)
+            self.odometry.rebaseline()
+            self.last_stamp_ns, self.last_tick = -1, None
+        self.epoch = epoch
+
+    def _write_checkpoint(self) -> None:
+        if self.checkpoint_path is None or self.epoch is None:
+            return
+        state = self.odometry.snapshot()
+        checkpoint = Checkpoint(epoch=self.epoch, last_stamp_ns=self.last_stamp_ns, last_tick=self.last_tick or 0,
+                                x=state.x, y=state.y, theta=state.theta, v=state.v, omega=state.omega,
+                                distance=state.distance, baseline=state.baseline)
+        # Written aside and renamed: a reader (a restart after SIGKILL) sees the old or the new file whole.
+        temporary = self.checkpoint_path.with_name(self.checkpoint_path.name + ".tmp")
+        temporary.write_bytes(msgspec.json.encode(checkpoint))
+        os.replace(temporary, self.checkpoint_path)
+        self.checkpoint_due = time.monotonic() + CHECKPOINT_PERIOD_S
+
+    def on_stop(self) -> None:
+        self._write_checkpoint()
 
     def _publish_latest(self, stamp_ns: int) -> None:
         o = self.odometry
@@ -103,6 +232,7 @@ class OdometryService(Node):
         self.log.info("odometry reset to (%.3f, %.3f, %.3f)%s", request.x, request.y, request.theta,
                       "" if request.after_stamp_ns is None else f" after {request.after_stamp_ns * 1e-9:.3f} s")
         self._publish_latest(max(self.last_stamp_ns, 0))
+        self._write_checkpoint()
         return self.latest
 
     def _pose(self, _request: None) -> Odometry:

@@ -6,6 +6,12 @@ lap (turn left, then drive 3.75 m, 2.9 m, 3.75 m, 2.9 m), shows progress, waits 
 controller is idle, marks the end, and sums the mission up (shared/contract/summary.py)
 from the markers the controller recorded after each drive; `print_report` prints the
 seed's Table 3 (initial and final pose, true and odometry) and the per-lap figures.
+
+A controller that goes away mid-mission (its lockstep token vanishes: killed, crashed,
+restarted by `wheelmesh up`) loses its goal queue. The mission waits for a controller to
+come back, holds the sim, and sends what is left: the goals whose drive has no marker yet,
+the first of them re-aimed from the current odometry pose at the target it had in the
+odometry frame (the chain of goals from the start), so the course is the same.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ from shared.contract.course import LAP_LEGS, lap_goals
 from shared.contract.keys import Keys
 from shared.contract.messages import (
     ControllerStatus,
+    Goal,
     GoalsReply,
     GoalsRequest,
     Marker,
@@ -30,11 +37,14 @@ from shared.contract.messages import (
     ResetRequest,
 )
 from shared.contract.summary import Instant, MissionSummary, summarise
+from shared.core.inverse_kinematics import MIN_DISTANCE, compose, goal_steps, relative_goal
 from shared.mesh.bus import Bus
 from shared.mesh.lockstep import LockstepHold
 from shared.mesh.session import Interrupted
 
 SETTLE_S = 0.5  # sim s after the last goal before the final pose is taken
+CONTROLLER_BACK_TIMEOUT_S = 60.0  # wall s the mission waits for a controller that went away
+MARKERS_TIMEOUT_S = 30.0  # wall s the mission waits for the marker of every drive
 START_LABEL, END_LABEL = "mission start", "mission end"
 SEED_TABLE3 = {"true": Pose2D(x=-0.44, y=-0.29, theta=-0.31), "odom": Pose2D(x=-3.22, y=0.33, theta=1.43)}
 
@@ -50,27 +60,36 @@ class BoxesMission:
         # from markers, so the mission adds no per-tick load to the mesh.
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
         self.status: ControllerStatus | None = None
+        self.controller_present = False
+        self.controller_lost = False  # went away since the goals were sent
         bus.subscribe_to(keys.controller_status, ControllerStatus, self.inbox)
+        bus.watch_tokens(keys.lockstep_participant("controller"), lambda _key, alive: self.inbox.put(alive))
 
     def _take_status(self, timeout: float = 0.05) -> None:
-        """Keep the newest controller status that arrives within `timeout`."""
+        """Keep the newest controller status (and the controller's presence) that arrives
+        within `timeout`."""
         try:
             event = self.inbox.get(timeout=timeout)
         except queue.Empty:
             return
         while True:
-            if self.status is None or event.stamp_ns >= self.status.stamp_ns:
+            if isinstance(event, bool):
+                self.controller_lost |= self.controller_present and not event
+                self.controller_present = event
+            elif self.status is None or event.stamp_ns >= self.status.stamp_ns:
                 self.status = event
             try:
                 event = self.inbox.get_nowait()
             except queue.Empty:
                 return
 
-    def _wait(self, condition, what: str, timeout: float) -> None:
+    def _wait(self, condition, what: str, timeout: float, *, controller_needed: bool = False) -> None:
         deadline = time.monotonic() + timeout
         while not condition():
             if self.bus.stop.is_set():
                 raise Interrupted(f"mission: stopped while waiting for {what}")
+            if controller_needed and self.controller_lost:
+                raise ControllerLost()
             if time.monotonic() > deadline:
                 raise TimeoutError(f"mission: timed out after {timeout:g} s waiting for {what}")
             self._take_status()
@@ -78,8 +97,9 @@ class BoxesMission:
     def _instant_at(self, stamp_ns: int, label: str, timeout: float) -> Instant:
         """A marker (true and odometry pose) of the tick at `stamp_ns`, once it has passed."""
         self._wait(lambda: self.status.stamp_ns >= stamp_ns, f"sim time {stamp_ns * 1e-9:.3f} s", timeout)
-        marker = self.bus.request(self.keys.markers_mark, MarkRequest(stamp_ns=stamp_ns, label=label),
-                                  Marker, timeout=10.0)
+        # Asked again while the marker recorder does not answer (restarting); it keeps one
+        # marker per stamp and label, so a request that went through twice counts once.
+        marker = self._request(self.keys.markers_mark, MarkRequest(stamp_ns=stamp_ns, label=label), Marker, 60.0)
         if marker.odom is None or marker.truth is None:
             raise RuntimeError(f"the marker recorder has no {'odometry' if marker.odom is None else 'true'} pose")
         return Instant(stamp_ns=marker.stamp_ns, true=marker.truth, odom=marker.odom)
@@ -107,40 +127,137 @@ class BoxesMission:
         with LockstepHold(self.bus, self.keys, "mission") as now_ns:
             self._request(self.keys.sim_reset, ResetRequest(fresh_physics=True), ResetReply, ready_timeout)
             # From the held tick on, whatever of the old world is still on its way.
-            self._request(self.keys.odom_reset, ResetRequest(after_stamp_ns=now_ns), Odometry, ready_timeout)
+            odom = self._request(self.keys.odom_reset, ResetRequest(after_stamp_ns=now_ns), Odometry, ready_timeout)
             # Start once the odometry's reset has taken effect and the robot has settled.
             start_ns = now_ns + int(SETTLE_S * 1e9)
             reply = self.bus.request(self.keys.controller_goals, GoalsRequest(goals=goals, start_stamp_ns=start_ns),
                                      GoalsReply, timeout=10.0)
-        target_total = reply.goals_total
+        self.controller_present = True  # it answered: from now on its going away counts
         initial = self._instant_at(start_ns, START_LABEL, 60.0)
         wall_start, sim_start = time.monotonic(), initial.stamp_ns
+        start = (odom.x, odom.y, odom.theta)
         last_report = wall_start
+        sent, reply_now = len(goals), reply
 
         def done() -> bool:
             nonlocal last_report
             s = self.status
             if time.monotonic() - last_report > 1.0:
                 last_report = time.monotonic()
-                self._report_progress(s, target_total - len(goals), len(goals), wall_start, sim_start)
-            return s.goals_done >= target_total and s.current_action == "idle"
+                # Goals done before this controller got them, and by it since.
+                done_goals = len(goals) - sent + s.goals_done - (reply_now.goals_total - sent)
+                self._report_progress(s, done_goals, len(goals), wall_start, sim_start)
+            return (s.instance == reply_now.instance and s.goals_done >= reply_now.goals_total
+                    and s.current_action == "idle")
 
-        self._wait(done, f"{len(goals)} goals", timeout)
+        while True:
+            try:
+                self._wait(done, f"{len(goals)} goals", timeout, controller_needed=True)
+                break
+            except ControllerLost:
+                resent = self._resend_after_controller_loss(goals, start, markers_before, reply_now.instance)
+                if resent is not None:
+                    sent, reply_now = resent
         final = self._instant_at(self.status.stamp_ns + int(SETTLE_S * 1e9), END_LABEL, 60.0)
         wall = time.monotonic() - wall_start
-        recorded = self.bus.request(self.keys.markers, None, MarkerList, timeout=5.0).markers[markers_before:]
+        recorded = self._drive_markers(goals, markers_before)
         markers = [m for m in recorded if m.label not in (START_LABEL, END_LABEL)]
         return summarise(laps, initial, final, markers, self.status.mode, wall)
 
-    def _report_progress(self, status: ControllerStatus, first_goal: int, goals: int,
+    def _resend_after_controller_loss(self, goals: list, start: tuple[float, float, float], markers_before: int,
+                                      instance: int) -> tuple[int, GoalsReply] | None:
+        """Wait for a controller; if it is a new one (restarted: its queue is gone), send it
+        the goals without a drive marker, the first re-aimed from the current pose:
+        (goals sent, its reply); None if the same controller came back (a link that went
+        down and up) with its queue."""
+        self.progress("mission: the controller went away; waiting for it to come back")
+        self.controller_lost = False
+        lost_at = self.status.stamp_ns
+        self._wait(lambda: self.controller_present and (self.status.instance != instance
+                                                        or self.status.stamp_ns > lost_at),
+                   "the controller to come back", CONTROLLER_BACK_TIMEOUT_S)
+        if self.status.instance == instance:
+            self.progress("mission: the same controller is back, with its goals")
+            return None
+        with LockstepHold(self.bus, self.keys, "mission") as now_ns:
+            recorded = {m.label: m for m in self._request(self.keys.markers, None, MarkerList,
+                                                          CONTROLLER_BACK_TIMEOUT_S).markers[markers_before:]}
+            left = [index for index, goal in enumerate(goals) if goal.label not in recorded]
+            odom = self._odometry_at(now_ns)
+            pose = (odom.x, odom.y, odom.theta)
+            resent = []
+            if left:
+                first = left[0]
+                target = _target(goals, first, start, recorded, self.status.mode)
+                again = relative_goal(pose, target, goals[first].label)
+                if goal_steps(again)[1] < MIN_DISTANCE:
+                    # Its drive ended before the controller could report it: mark it now.
+                    self.bus.request(self.keys.markers_mark, MarkRequest(stamp_ns=odom.stamp_ns,
+                                                                         label=goals[first].label), Marker, timeout=30)
+                resent = [Goal(x=again.x, y=again.y, theta=again.theta, label=again.label),
+                          *(goals[index] for index in left[1:])]
+            if resent:
+                reply = self._request(self.keys.controller_goals, GoalsRequest(goals=resent, start_stamp_ns=now_ns),
+                                      GoalsReply, CONTROLLER_BACK_TIMEOUT_S)
+            else:  # every drive is done: wait for the new controller to be idle
+                s = self.status
+                reply = GoalsReply(accepted=0, queue_length=0, goals_total=s.goals_total, instance=s.instance)
+        self.progress(f"mission: a new controller is there; {len(resent)} goal(s) sent again from "
+                      f"({pose[0]:.3f}, {pose[1]:.3f}, {pose[2]:.3f})")
+        return len(resent), reply
+
+    def _drive_markers(self, goals: list, markers_before: int) -> list[Marker]:
+        """The markers of this mission, once every drive has one (a marker recorder or an
+        odometry that was restarted can still be catching up); after MARKERS_TIMEOUT_S
+        what there is, with a line naming what is missing."""
+        deadline = time.monotonic() + MARKERS_TIMEOUT_S
+        while True:
+            recorded = self._request(self.keys.markers, None, MarkerList, MARKERS_TIMEOUT_S).markers[markers_before:]
+            missing = {goal.label for goal in goals} - {m.label for m in recorded}
+            if not missing:
+                return recorded
+            if time.monotonic() > deadline:
+                self.progress(f"mission: no marker for {len(missing)} drive(s): {', '.join(sorted(missing))}")
+                return recorded
+            if self.bus.stop.wait(0.1):
+                raise Interrupted("mission: stopped while waiting for the markers")
+
+    def _odometry_at(self, stamp_ns: int) -> Odometry:
+        """The odometry of the held tick (it may still be on its way)."""
+        deadline = time.monotonic() + CONTROLLER_BACK_TIMEOUT_S
+        while True:
+            odom = self._request(self.keys.odom_pose, None, Odometry, CONTROLLER_BACK_TIMEOUT_S)
+            if odom.stamp_ns >= stamp_ns or time.monotonic() > deadline:
+                return odom
+            time.sleep(0.05)
+
+    def _report_progress(self, status: ControllerStatus, done: int, goals: int,
                          wall_start: float, sim_start: int) -> None:
-        done = status.goals_done - first_goal
         sim = (status.stamp_ns - sim_start) * 1e-9
         wall = time.monotonic() - wall_start
         lap = min(done // len(LAP_LEGS) + 1, goals // len(LAP_LEGS))
         self.progress(f"lap {lap}/{goals // len(LAP_LEGS)}  goals {done}/{goals}  "
                       f"sim {sim:7.1f} s  wall {wall:6.1f} s  x{sim / wall if wall > 0 else 0:5.1f} real time  "
                       f"{status.current_action}")
+
+
+class ControllerLost(Exception):
+    """The controller's lockstep token vanished while goals were outstanding."""
+
+
+def _target(goals: list, index: int, start: tuple[float, float, float], recorded: dict[str, Marker],
+            mode: str) -> tuple[float, float, float]:
+    """Where goal `index` ends in the odometry frame, as the controller would have aimed it:
+    in closed loop chained on the targets before it from `start`; in open loop (each goal
+    timed from where the last one really ended) from the odometry pose of the marker of
+    the drive before it."""
+    if mode == "open-loop" and index > 0 and goals[index - 1].label in recorded:
+        previous = recorded[goals[index - 1].label].odom
+        return compose((previous.x, previous.y, previous.theta), goals[index])
+    pose = start
+    for goal in goals[:index + 1]:
+        pose = compose(pose, goal)
+    return pose
 
 
 def print_report(summary: MissionSummary) -> None:

@@ -92,6 +92,14 @@ class Keys:
         return self._key("odom/pose")
 
     @property
+    def sim_history(self) -> str:
+        return self._key("sim/history")
+
+    @property
+    def odom_history(self) -> str:
+        return self._key("odom/history")
+
+    @property
     def markers(self) -> str:
         return self._key("markers")
 

@@ -29,6 +29,7 @@ class Message(msgspec.Struct, forbid_unknown_fields=False):
 class Clock(Message):
     stamp_ns: StampNs
     tick: int = 0  # control tick counter since the sim started
+    epoch: int = 0  # the sim run's identifier (see StateBatch)
 
 
 class JointStates(Message):
@@ -73,6 +74,10 @@ class StateBatch(Message):
     command_left: list[float]  # the wheel rates applied over the step that starts at the row, rad/s
     command_right: list[float]
     contacts: list[list[str]]  # what touched the robot at each row, the ground aside
+    # The sim run's identifier (its start, ns since the Unix epoch): a restarted sim
+    # starts again at stamp 0 with its encoders at 0, so a consumer that sees another
+    # epoch starts over instead of integrating the jump.
+    epoch: int = 0
 
 
 class WheelCommand(Message):
@@ -177,11 +182,12 @@ class ErrorReply(Message):
 
 
 class ServiceStats(Message):
-    """What a service has received and skipped, per key, since it started."""
+    """What a service has received, skipped and missed, per key, since it started."""
 
     service: str
     received: dict[str, int]
     malformed: dict[str, int]
+    missed: dict[str, int] = {}  # samples of a recovered stream lost for good (beyond the publisher's cache)
 
 
 # --- markers ---------------------------------------------------------------------------
@@ -225,6 +231,7 @@ class GoalsReply(Message):
     accepted: int
     queue_length: int
     goals_total: int
+    instance: int = 0  # the controller process's start (ns since the Unix epoch): a restart changes it
 
 
 class ControllerStatus(Message):
@@ -237,6 +244,7 @@ class ControllerStatus(Message):
     actions_done: int
     left: float  # the wheel command sent this tick, rad/s
     right: float
+    instance: int = 0  # as in GoalsReply
 
 
 # --- lockstep --------------------------------------------------------------------------
@@ -263,6 +271,46 @@ class Horizon(Message):
     # "publish the state as soon as you reach this stamp": what the participant needs next
     # to decide further ahead (a closed-loop controller: the odometry one period on)
     wake_ns: StampNs | None = None
+
+
+# --- history: the recent batches of a stream, for a consumer that missed them -------------
+
+
+class HistoryRequest(Message):
+    """`sim/history`, `odom/history`: the rows stamped after `after_stamp_ns`, oldest
+    first, at most `max_rows` (ask again after the last one for more); the reply is one
+    batch of the stream's type, empty when there is nothing after."""
+
+    after_stamp_ns: int = -1
+    max_rows: int = 6000
+
+
+BATCH_SCALARS = ("joints", "epoch")  # fields of a batch that are not columns
+
+
+def batch_columns(batch_type: type[StateBatch | OdometryBatch]) -> tuple[str, ...]:
+    return tuple(name for name in batch_type.__struct_fields__ if name not in BATCH_SCALARS)
+
+
+def rows_after(batches: list[StateBatch] | list[OdometryBatch], after_stamp_ns: int, max_rows: int):
+    """One batch of the rows stamped after `after_stamp_ns` in `batches` (oldest first),
+    at most `max_rows`, each stamp once; None if `batches` is empty."""
+    if not batches:
+        return None
+    batch_type = type(batches[-1])
+    columns = {name: [] for name in batch_columns(batch_type)}
+    newest = after_stamp_ns
+    for batch in batches:
+        for i, stamp in enumerate(batch.stamp_ns):
+            if stamp <= newest:
+                continue
+            if len(columns["stamp_ns"]) >= max_rows:
+                break
+            newest = stamp
+            for name, values in columns.items():
+                values.append(getattr(batch, name)[i])
+    scalars = {name: getattr(batches[-1], name) for name in BATCH_SCALARS if name in batch_type.__struct_fields__}
+    return batch_type(**columns, **scalars)
 
 
 def state_rows(batch: StateBatch) -> list[tuple[Clock, JointStates, GroundTruth]]:

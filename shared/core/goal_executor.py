@@ -25,11 +25,11 @@ from shared.core.inverse_kinematics import (
     ROTATE_WHEEL_SPEED,
     Action,
     Goal,
-    RelativeGoal,
     action_wheel_rates,
     compose,
     goal_steps,
     plan_goal,
+    relative_goal,
 )
 from shared.core.kinematics import WheelGeometry, twist_to_wheel_rates, wrap_angle
 
@@ -183,7 +183,7 @@ class GoalExecutor:
         self._target = compose(reference, goal)
         # The same three steps as open loop, but measured from where the robot really
         # is (by odometry) against the fixed target.
-        relative = _relative_goal(pose, self._target)
+        relative = relative_goal(pose, self._target)
         first, distance, last = goal_steps(relative)
         if distance >= MIN_DISTANCE:
             self._actions.append(Action("ROTATE", first, 0.0, 0.0, 0.0, goal.label))
@@ -237,10 +237,3 @@ class GoalExecutor:
         rate = min(self.turn_rate, max(g.min_turn_fraction * self.turn_rate, g.turn_gain * abs(error)))
         return 0.0, math.copysign(rate, error)
 
-
-def _relative_goal(pose: Pose, target: Pose) -> RelativeGoal:
-    """`target` expressed in the frame of `pose`."""
-    x, y, theta = pose
-    c, s = math.cos(theta), math.sin(theta)
-    dx, dy = target[0] - x, target[1] - y
-    return RelativeGoal(x=c * dx + s * dy, y=-s * dx + c * dy, theta=target[2] - theta)

@@ -127,3 +127,12 @@ def compose(pose: tuple[float, float, float], goal: Goal) -> tuple[float, float,
     x, y, theta = pose
     c, s = math.cos(theta), math.sin(theta)
     return x + c * goal.x - s * goal.y, y + s * goal.x + c * goal.y, theta + goal.theta
+
+
+def relative_goal(pose: tuple[float, float, float], target: tuple[float, float, float],
+                  label: str = "") -> RelativeGoal:
+    """`target` expressed in the frame of `pose` (the inverse of `compose`)."""
+    x, y, theta = pose
+    c, s = math.cos(theta), math.sin(theta)
+    dx, dy = target[0] - x, target[1] - y
+    return RelativeGoal(x=c * dx + s * dy, y=-s * dx + c * dy, theta=target[2] - theta, label=label)

@@ -59,6 +59,20 @@ def integrate_arc(
     )
 
 
+@dataclass(frozen=True)
+class ArcState:
+    """An ArcOdometry's whole state: pose (theta continuous), twist, distance, and the
+    encoder baseline (stamp_ns, left, right) the next sample is measured from."""
+
+    x: float
+    y: float
+    theta: float
+    v: float
+    omega: float
+    distance: float
+    baseline: tuple[int, float, float] | None
+
+
 class ArcOdometry:
     """Dead reckoning from wheel encoder positions, integrated on the exact arc.
 
@@ -74,6 +88,24 @@ class ArcOdometry:
         self.v = self.omega = 0.0
         self.distance = 0.0
         self._last: tuple[int, float, float] | None = None  # stamp_ns, left, right
+
+    def snapshot(self) -> ArcState:
+        """Everything the integration needs to continue exactly where it is."""
+        return ArcState(self.x, self.y, self.theta, self.v, self.omega, self.distance, self._last)
+
+    def restore(self, state: ArcState) -> None:
+        self.x, self.y, self.theta = state.x, state.y, state.theta
+        self.v, self.omega, self.distance = state.v, state.omega, state.distance
+        self._last = state.baseline
+
+    @property
+    def has_baseline(self) -> bool:
+        return self._last is not None
+
+    def rebaseline(self) -> None:
+        """Keep the pose; the next encoder sample becomes the baseline (encoders that
+        restarted: a jump of theirs is no motion)."""
+        self._last = None
 
     def reset(self, x: float = 0.0, y: float = 0.0, theta: float = 0.0) -> None:
         """Set the pose; the next encoder sample becomes the new baseline."""

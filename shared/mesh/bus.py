@@ -5,6 +5,8 @@ Rules this layer enforces so that services do not have to remember them:
 - a payload that does not decode into the expected type is logged, counted per key and
   skipped; it never raises into Zenoh and never stops a service;
 - publishers of data that must not be lost use congestion control BLOCK;
+- what a service lost for good (rows a restarted consumer could not catch up on) is
+  counted as `missed` in its stats and logged, never silent;
 - Zenoh callbacks only decode and hand over (a handler must not block); queries are
   answered on the service's own thread via `QueryEvent.answer()`, and a query is always
   finalised, so no querier is left waiting;
@@ -109,6 +111,16 @@ class RawSample:
 
 
 @dataclass(frozen=True)
+class Answer:
+    """The outcome of `Bus.request_async`, put into the caller's inbox: the reply, or why
+    there is none, with the caller's `tag`."""
+
+    tag: Any
+    message: Any = None
+    error: str | None = None
+
+
+@dataclass(frozen=True)
 class Keyed:
     """A decoded message with the key it arrived on (e.g. to name its sender by the key)."""
 
@@ -127,6 +139,7 @@ class Bus:
         self.stop = stop or threading.Event()
         self.received: Counter[str] = Counter()
         self.malformed: Counter[str] = Counter()
+        self.missed: Counter[str] = Counter()  # inputs lost for good, per kind
         self._declared: list[Any] = []
         self._lock = threading.Lock()
 
@@ -176,6 +189,13 @@ class Bus:
                 inbox.put(RawSample(str(sample.key_expr), sample.payload.to_bytes()))
 
         self._declared.append(self.session.declare_subscriber(key, on_sample))
+
+    def count_missed(self, what: str, count: int) -> None:
+        """`count` more inputs of kind `what` lost for good (counted in stats, logged)."""
+        with self._lock:
+            self.missed[what] += count
+            total = self.missed[what]
+        log.warning("%d lost for good on %s (%d so far)", count, what, total)
 
     def decode(self, sample: RawSample, decoder: msgspec.msgpack.Decoder | None) -> Any:
         """Count the sample as received and decode it (None: count only); a malformed
@@ -274,6 +294,33 @@ class Bus:
                 except (msgspec.DecodeError, msgspec.ValidationError) as exc:
                     raise RequestError(f"{key}: reply is not a {reply_type.__name__}: {exc}") from exc
             raise RequestError(f"{key}: {_error_text(reply.err.payload.to_bytes())}")
+
+    def request_async(self, key: str, request: Message | None, reply_type: type[M], inbox: queue.SimpleQueue,
+                      tag: Any, *, timeout: float = 5.0) -> None:
+        """Send one query without waiting: one `Answer(tag, ...)` goes into `inbox`, with
+        the first reply, or the error (an error reply, no reply within `timeout`)."""
+        answered = threading.Event()
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            if answered.is_set():
+                return
+            answered.set()
+            if reply.ok is None:
+                inbox.put(Answer(tag, error=f"{key}: {_error_text(reply.err.payload.to_bytes())}"))
+                return
+            try:
+                inbox.put(Answer(tag, message=msgspec.msgpack.decode(reply.ok.payload.to_bytes(), type=reply_type)))
+            except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+                inbox.put(Answer(tag, error=f"{key}: reply is not a {reply_type.__name__}: {exc}"))
+
+        def on_done() -> None:
+            if not answered.is_set():
+                inbox.put(Answer(tag, error=f"{key}: no reply within {timeout:g} s (is the service running?)"))
+
+        payload = encode(request) if request is not None else None
+        self.session.get(key, zenoh.handlers.Callback(on_reply, on_done), payload=payload,
+                         encoding=MSGPACK if payload is not None else None, timeout=timeout,
+                         congestion_control=zenoh.CongestionControl.BLOCK)
 
     def request_when_answering(
         self, key: str, request: Message | None, reply_type: type[M], *, timeout: float,

@@ -134,7 +134,8 @@ class Node:
         self.serve(self.keys.stats(self.name), None, self._stats)
 
     def _stats(self, _request: None) -> ServiceStats:
-        return ServiceStats(service=self.name, received=dict(self.bus.received), malformed=dict(self.bus.malformed))
+        return ServiceStats(service=self.name, received=dict(self.bus.received), malformed=dict(self.bus.malformed),
+                            missed=dict(self.bus.missed))
 
     # -- the loop ----------------------------------------------------------------------------
 

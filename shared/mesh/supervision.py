@@ -5,7 +5,10 @@ with SIGINT (or SIGTERM) and killed if it will not go. `ServiceMesh` starts ever
 of one robot (what `wheelmesh up`, `demo` and `bench` run): the simulator listens on the
 mesh endpoint (default `tcp/127.0.0.1:7447`, the same as a service started by hand, so
 any Zenoh tool can join), the others connect to it in peer mode. Each logs to
-`<run dir>/<service>.log`; if one dies the mesh says which, and stops the rest.
+`<run dir>/<service>.log`. A service that dies while the mesh runs is started again with
+the same command (`MeshOptions.restarts` times at most, after a growing pause, logged),
+unless it stopped on a configuration error (exit status 2: it would fail again) or has
+used up its restarts; then the mesh says which service died and why, and stops the rest.
 """
 
 from __future__ import annotations
@@ -37,6 +40,9 @@ REPO = Path(__file__).resolve().parents[2]
 STOP_ORDER = ("controller", "odometry", "markers", "recorder", "sim")
 READY_TIMEOUT_S = 60.0
 WATCH_PERIOD_S = 0.2  # wall s between looks at the service processes
+RESTART_PAUSE_S = (0.2, 1.0, 2.0, 5.0)  # wall s before the 1st, 2nd, 3rd, later restart of a service
+DEFAULT_RESTARTS = 3
+CONFIG_ERROR_STATUS = 2  # what a service exits with on a bad flag or file: a restart would fail again
 # What a service prints when it fails: argparse's "error:", logging's "ERROR", a traceback's
 # last line ("SomethingError: ...", "...Exception: ...").
 ERROR_LINE = re.compile(r"error|exception", re.IGNORECASE)
@@ -113,6 +119,7 @@ class MeshOptions:
     gui: bool = False
     log_level: str | None = None
     sim_args: list[str] = field(default_factory=list)
+    restarts: int = 0  # times each service is started again after it died (0: a death stops the mesh)
 
 
 def add_mesh_arguments(parser: argparse.ArgumentParser, *, realtime_default: float = 1.0) -> None:
@@ -135,6 +142,9 @@ def add_mesh_arguments(parser: argparse.ArgumentParser, *, realtime_default: flo
     parser.add_argument("--no-record", action="store_true", help="do not start the Rerun recorder")
     parser.add_argument("--gui", action="store_true", help="open PyBullet's window")
     parser.add_argument("--log-level", default=None, help="for every service (default INFO)")
+    parser.add_argument("--restarts", type=int, default=DEFAULT_RESTARTS, metavar="N",
+                        help=f"start a service that died again, up to N times (default {DEFAULT_RESTARTS}; "
+                             "0: a death stops everything)")
     parser.add_argument("--sim-arg", action="append", default=[], metavar="ARG",
                         help="extra argument for `wheelmesh sim`, repeatable (e.g. --sim-arg=--true-separation=0.33)")
 
@@ -151,12 +161,14 @@ def mesh_options(args: argparse.Namespace) -> MeshOptions:
         raise ConfigError(str(exc)) from exc
     if args.realtime_factor < 0:
         raise ConfigError("--realtime-factor must be >= 0")
+    if not 0 <= args.restarts <= 100:
+        raise ConfigError("--restarts must be between 0 and 100")
     return MeshOptions(
         robot=args.robot, endpoint=args.endpoint, run_dir=args.run_dir or new_run_dir(),
         params=args.params, control_mode=args.control_mode, control_period=args.control_period,
         lockstep=args.pacing == "lockstep",
         realtime_factor=args.realtime_factor, record=not args.no_record, gui=args.gui,
-        log_level=args.log_level, sim_args=list(args.sim_arg),
+        log_level=args.log_level, sim_args=list(args.sim_arg), restarts=args.restarts,
     )
 
 
@@ -180,6 +192,8 @@ class ServiceMesh:
         self.services: dict[str, ServiceProcess] = {}
         self.bus: Bus | None = None
         self.died: ServiceDied | None = None  # the first service that exited under `watch`
+        self.restarted: dict[str, int] = {}  # service -> times started again
+        self._lock = threading.Lock()
 
     def _common(self) -> list[str]:
         common = ["--robot", self.options.robot]
@@ -194,7 +208,7 @@ class ServiceMesh:
         pacing = (["--lockstep"] if o.lockstep else []) + ["--realtime-factor", str(o.realtime_factor)]
         commands = {
             "sim": ["sim", "--listen", o.endpoint, *pacing, *(["--gui"] if o.gui else []), *o.sim_args],
-            "odometry": ["odometry", *connect, *params],
+            "odometry": ["odometry", *connect, *params, "--checkpoint", str(o.run_dir / "odometry.checkpoint")],
             "controller": ["controller", *connect, *params, "--mode", o.control_mode,
                            *([] if o.control_period is None else ["--control-period", str(o.control_period)])],
             "markers": ["markers", *connect, "--file", str(o.run_dir / "markers.jsonl")],
@@ -236,13 +250,32 @@ class ServiceMesh:
 
         def watchdog() -> None:
             while not self.stop_event.wait(WATCH_PERIOD_S):
-                try:
-                    self.check_alive()
-                except ServiceDied as exc:
-                    self.died = exc
-                    self.stop_event.set()
+                for name, service in list(self.services.items()):
+                    if not service.alive() and not self._restart(name, service):
+                        self.died = ServiceDied(service)
+                        self.stop_event.set()
+                        return
 
         threading.Thread(target=watchdog, name="watchdog", daemon=True).start()
+
+    def _restart(self, name: str, service: ServiceProcess) -> bool:
+        """Start a dead service again if its policy allows; False if it does not."""
+        count = self.restarted.get(name, 0)
+        status = service.proc.returncode
+        if status == CONFIG_ERROR_STATUS or count >= self.options.restarts:
+            return False
+        pause = RESTART_PAUSE_S[min(count, len(RESTART_PAUSE_S) - 1)]
+        log.warning("service %s exited with status %s (%s); starting it again in %g s (restart %d of %d)",
+                    name, status, service.last_error(), pause, count + 1, self.options.restarts)
+        if self.stop_event.wait(pause):
+            return True  # stopping anyway
+        with self._lock:  # never start one after stop() has signalled the others
+            if self.stop_event.is_set():
+                return True
+            service.stop(None, timeout=0)  # reaped; closes its log
+            self.restarted[name] = count + 1
+            self.services[name] = ServiceProcess(name, service.argv, service.log_path)
+        return True
 
     def cpu_seconds(self) -> dict[str, float]:
         """CPU time (user + system) each running service has used so far, from /proc."""
@@ -263,7 +296,8 @@ class ServiceMesh:
 
     def stop(self) -> dict[str, int]:
         """Stop in an order that lets each finish its work (the sim last); exit statuses."""
-        self.stop_event.set()  # the watchdog ends: these exits are ours
+        with self._lock:
+            self.stop_event.set()  # the watchdog ends: these exits are ours
         statuses = {}
         if self.bus is not None:
             self.bus.close()

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import threading
 import time
+import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -56,12 +57,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-png", action="store_true", help="do not write the PNG beside the recording")
 
 
+def free_segment(path: Path) -> Path:
+    """`path` if it does not exist, else the first free `<stem>.<n><suffix>`: a restarted
+    recorder continues in a new segment and never truncates what an earlier one wrote."""
+    candidate, n = path, 0
+    while candidate.exists():
+        n += 1
+        candidate = path.with_name(f"{path.stem}.{n}{path.suffix}")
+    return candidate
+
+
 def run(args: argparse.Namespace) -> int:
     with ServiceContext(args, "recorder") as ctx:
         recorder = Recorder(ctx.bus, ctx.keys, ctx.stop, args.save, serve=args.serve, viewer_url=args.connect_viewer)
         recorder.run()
         if not args.no_png:
-            recorder.write_png(args.save.with_suffix(".png"))
+            recorder.write_png(recorder.segment.with_suffix(".png"))
     return 0
 
 
@@ -98,6 +109,7 @@ class Recorder(Node):
                  viewer_url: str | None = None):
         super().__init__("recorder", bus, keys, stop)
         self.path = path
+        self.segment = free_segment(path)  # the file this process writes: never one that exists
         self.pending: dict[str, _Columns] = {}
         self.truth: StampedHistory[tuple[float, float, float]] = StampedHistory(ERROR_HISTORY)
         self.odom: StampedHistory[tuple[float, float, float]] = StampedHistory(ERROR_HISTORY)
@@ -121,10 +133,12 @@ class Recorder(Node):
         }
 
         path.parent.mkdir(parents=True, exist_ok=True)
-        self.run_id = f"{keys.robot}-{int(time.time())}"
+        # One recording id per --save path: the segments of a restarted recorder open as
+        # one recording (`rerun mission.rrd mission.1.rrd ...`).
+        self.run_id = f"{keys.robot}-{uuid.uuid5(uuid.NAMESPACE_URL, str(path.resolve()))}"
         self.mode = ""  # the controller's, from its status
         self.rec = rr.RecordingStream("wheelmesh", recording_id=self.run_id)
-        sinks = [rr.FileSink(str(path))]
+        sinks = [rr.FileSink(str(self.segment))]
         if serve:
             sinks.append(rr.GrpcServerSink())
         if viewer_url is not None:
@@ -134,7 +148,7 @@ class Recorder(Node):
         self.on(RawSample, self._on_sample)
         bus.subscribe_raw(keys.everything, self.inbox)
         self.serve_stats()
-        self.log.info("recording %s into %s", keys.everything, path)
+        self.log.info("recording %s into %s", keys.everything, self.segment)
 
     # -- the loop ----------------------------------------------------------------------------
 
@@ -143,6 +157,7 @@ class Recorder(Node):
             self._log_world()
         if time.monotonic() >= self.next_flush:
             self._flush()
+            self.rec.flush(timeout_sec=0.0)  # on its way to the file: a SIGKILL loses at most the last flush
             self.next_flush = time.monotonic() + FLUSH_EVERY_S
 
     def on_stop(self) -> None:
@@ -153,7 +168,7 @@ class Recorder(Node):
         self.log.info("received per key: %s", dict(sorted(self.bus.received.items())))
         if self.bus.malformed:
             self.log.warning("malformed per key: %s", dict(self.bus.malformed))
-        self.log.info("recording finalised: %s", self.path)
+        self.log.info("recording finalised: %s", self.segment)
 
     def _on_sample(self, sample: RawSample) -> None:
         decoder, handler = self.routes.get(sample.key, (None, None))

@@ -30,6 +30,7 @@ from shared.contract.keys import Keys
 from shared.contract.messages import (
     Clock,
     GroundTruth,
+    HistoryRequest,
     Horizon,
     JointStates,
     NominalRobot,
@@ -44,6 +45,7 @@ from shared.core.barrier import CommandSchedule, LockstepBarrier
 from shared.core.kinematics import wrap_angle
 from shared.core.limits import WheelLimits
 from shared.core.timebase import Timebase
+from shared.mesh.batch_history import BatchHistory
 from shared.mesh.bus import BadRequest, Bus
 from shared.mesh.service import ConfigError, Node, ServiceContext, add_service_arguments
 
@@ -92,7 +94,8 @@ class _Rows:
     """The rows of the next StateBatch, column by column."""
 
     def __init__(self) -> None:
-        self.columns: dict[str, list] = {name: [] for name in StateBatch.__struct_fields__ if name != "joints"}
+        self.columns: dict[str, list] = {name: [] for name in StateBatch.__struct_fields__
+                                         if name not in ("joints", "epoch")}
 
     def __len__(self) -> int:
         return len(self.columns["stamp_ns"])
@@ -112,8 +115,8 @@ class _Rows:
         c["command_right"].append(applied[1])
         c["contacts"].append(contacts)
 
-    def batch(self, joints: list[str]) -> StateBatch:
-        return StateBatch(joints=joints, **{name: list(values) for name, values in self.columns.items()})
+    def batch(self, joints: list[str], epoch: int) -> StateBatch:
+        return StateBatch(joints=joints, epoch=epoch, **{name: list(values) for name, values in self.columns.items()})
 
     def clear(self) -> None:
         for values in self.columns.values():
@@ -203,6 +206,7 @@ class Simulator(Node):
         self.joint_names = list(self.physics.robot.joints)
         self.command_timeout_ns = int(pacing.command_timeout_s * 1e9)
 
+        self.epoch = time.time_ns()  # this run of the sim (see StateBatch.epoch)
         self.tick = 0
         self.steps = 0
         self.command = WheelCommand(left=0.0, right=0.0)
@@ -214,6 +218,7 @@ class Simulator(Node):
         self.early: dict[str, Horizon] = {}  # promises that came before their participant's token
         self.wake: dict[str, int] = {}  # participant -> the stamp whose state it wants as soon as it is there
         self.rows = _Rows()
+        self.history = BatchHistory()  # the recent batches, for `sim/history`
         self.newest: tuple | None = None  # the newest row, for publishing it again
         self.applied = (0.0, 0.0)  # the wheel rates of the step that ends at the next row
         self.record()  # tick 0, published when the loop starts
@@ -227,6 +232,7 @@ class Simulator(Node):
         self.on(ParticipantChange, self._on_participant)
         self.serve(keys.sim_info, None, self._info)
         self.serve(keys.sim_reset, ResetRequest, self._reset)
+        self.serve(keys.sim_history, HistoryRequest, self.history.answer)
         self.serve_stats()
         bus.watch_tokens(keys.lockstep_participants, lambda key, alive: self.inbox.put(
             ParticipantChange(key.rsplit("/", 1)[-1], alive)))
@@ -388,7 +394,9 @@ class Simulator(Node):
         """Publish the pending rows as one batch, and the newest on the per-tick keys."""
         if not len(self.rows):
             return
-        self.state_pub.put(self.rows.batch(self.joint_names))
+        batch = self.rows.batch(self.joint_names, self.epoch)
+        self.history.add(batch)
+        self.state_pub.put(batch)
         self.rows.clear()
         self._publish_per_tick()
 
@@ -404,7 +412,7 @@ class Simulator(Node):
         self.joint_pub.put(JointStates(stamp_ns=stamp, name=self.joint_names, position=positions, velocity=velocities))
         self.truth_pub.put(GroundTruth(stamp_ns=stamp, x=x, y=y, theta=theta, v=v, omega=omega, contacts=contacts))
         # Receivers match these by stamp: Zenoh does not keep order across keys.
-        self.clock_pub.put(Clock(stamp_ns=stamp, tick=tick))
+        self.clock_pub.put(Clock(stamp_ns=stamp, tick=tick, epoch=self.epoch))
 
     # -- queries -----------------------------------------------------------------------
 
