@@ -7,6 +7,7 @@ multicast scouting off, and a Zenoh session of its own connected to that port.
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -148,3 +149,72 @@ def run_up_and_mission(tmp_path: Path, *up_args: str, laps: int = 1) -> tuple[di
         status = up.stop(signal.SIGINT, timeout=30)
     assert status == 0, up.output
     return summary, stream, tap
+
+
+def service_pid(command: str, endpoint: str) -> int | None:
+    """The pid of the `wheelmesh <command>` process of the mesh at `endpoint` (its argv
+    names the endpoint), or None."""
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            argv = [arg.decode() for arg in (entry / "cmdline").read_bytes().split(b"\0") if arg]
+        except OSError:
+            continue
+        if "services.cli" in argv[:-1] and argv[argv.index("services.cli") + 1] == command and endpoint in argv:
+            return int(entry.name)
+    return None
+
+
+class FaultedRun:
+    """`wheelmesh up` (lockstep, as fast as possible, restarting what dies) and a one-lap
+    `wheelmesh mission boxes`, with `kill(command)` to SIGKILL a service mid-run."""
+
+    def __init__(self, tmp_path: Path, *up_args: str):
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.run_dir = tmp_path / "run"
+        self.up = ServiceProcess("up", ["up", "--endpoint", self.endpoint, "--run-dir", str(self.run_dir),
+                                        "--realtime-factor", "0", *up_args], tmp_path / "up.log")
+        wait_for(lambda: "running; run directory" in self.up.output, timeout=60, what="wheelmesh up")
+        self.tap = Tap(self.endpoint)
+        self.mission = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", "mission", "boxes", "--laps", "1", "--connect", self.endpoint,
+             "--run-dir", str(self.run_dir)], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    def sim_time(self) -> float:
+        status = self.tap.status
+        return status.stamp_ns * 1e-9 if status is not None and status.goals_total > 0 else 0.0
+
+    def kill_at(self, sim_s: float, command: str) -> float:
+        """SIGKILL `command` once the mission's sim time passes `sim_s`; the sim time it
+        happened at."""
+        wait_for(lambda: self.sim_time() >= sim_s or self.mission.poll() is not None, timeout=120,
+                 what=f"sim time {sim_s} s")
+        pid = service_pid(command, self.endpoint)
+        assert pid is not None, f"no {command} process"
+        os.kill(pid, signal.SIGKILL)
+        return self.sim_time()
+
+    def wait_answering(self, service: str) -> None:
+        self.tap.bus.request_when_answering(self.tap.keys.stats(service), None, ServiceStats, timeout=60)
+
+    def log_count(self, service: str, text: str) -> int:
+        return (self.run_dir / f"{service}.log").read_text().count(text)
+
+    def wait_log(self, service: str, text: str, more_than: int, timeout: float = 60) -> None:
+        """Until `text` is in the service's log more than `more_than` times (e.g. a restarted
+        recorder's catch-up)."""
+        wait_for(lambda: self.log_count(service, text) > more_than, timeout=timeout, what=text)
+
+    def finish(self) -> tuple[int, str, dict | None, list[dict]]:
+        """(mission exit status, its stderr, summary.json or None, markers.jsonl); stops it all."""
+        try:
+            _out, err = self.mission.communicate(timeout=300)
+        finally:
+            self.tap.close()
+            status = self.up.stop(signal.SIGINT, timeout=30)
+        assert status == 0, self.up.output[-3000:]
+        summary_path = self.run_dir / "summary.json"
+        summary = json.loads(summary_path.read_text()) if summary_path.exists() else None
+        markers = [json.loads(line) for line in (self.run_dir / "markers.jsonl").read_text().splitlines()]
+        return self.mission.returncode, err, summary, markers

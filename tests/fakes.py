@@ -27,8 +27,9 @@ class FakePublisher:
     def __init__(self, bus: FakeBus, key: str):
         self._bus, self._key = bus, key
 
-    def put(self, message: Message) -> None:
+    def put(self, message: Message) -> bytes:
         self._bus.put(self._key, message)
+        return encode(message)
 
 
 @dataclass

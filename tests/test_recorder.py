@@ -7,8 +7,6 @@ rerun-sdk 0.41 has no `rerun.dataframe`: the file is read chunk by chunk with
 from __future__ import annotations
 
 import signal
-import subprocess
-import sys
 import time
 from collections import Counter
 from pathlib import Path
@@ -16,6 +14,7 @@ from pathlib import Path
 import pyarrow
 import pytest
 import rerun.chunk as rc
+from recordings import stamps_of, verify
 
 from shared.contract.messages import (
     GroundTruth,
@@ -57,19 +56,6 @@ def last_translation(path: Path, entity: str) -> list[float]:
             if last_time is None or stamp >= last_time:
                 last_time, last = stamp, translation[0]
     return last
-
-
-def verify(path: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(path)],
-                          capture_output=True, text=True, timeout=120)
-
-
-def stamps_of(path: Path, entity: str) -> list[int]:
-    stamps = []
-    for chunk in rc.RrdReader(path).stream():
-        if chunk.entity_path == entity and not chunk.is_static:
-            stamps += chunk.to_record_batch().column("sim_time").cast(pyarrow.int64()).to_pylist()
-    return stamps
 
 
 def test_recording_holds_every_sample_and_the_last_pose_and_verifies(mesh: LocalMesh, tmp_path: Path):

@@ -108,7 +108,7 @@ class OdometryService(Node):
         self.epoch: int | None = None  # the sim run of the rows so far
         self.checkpoint_path = checkpoint_path
         self.checkpoint_due = 0.0  # wall time (time.monotonic()) of the next checkpoint write
-        self.history = BatchHistory()  # the recent `odom/batch`es, for `odom/history`
+        self.history = BatchHistory(OdometryBatch)  # the recent `odom/batch`es, for `odom/history`
         if resume is not None:
             self._resume(resume)
         self.odom_pub = bus.publisher(keys.odom)
@@ -143,8 +143,7 @@ class OdometryService(Node):
         out = OdometryBatch(stamp_ns=[], x=[], y=[], theta=[], v=[], omega=[], distance=[])
         self._integrate(batch, out)
         if out.stamp_ns:
-            self.history.add(out)
-            self.batch_pub.put(out)
+            self.history.add(out, self.batch_pub.put(out))
             self._publish_latest(out.stamp_ns[-1])
             if time.monotonic() >= self.checkpoint_due:
                 self._write_checkpoint()
@@ -161,8 +160,7 @@ class OdometryService(Node):
             out = OdometryBatch(stamp_ns=[], x=[], y=[], theta=[], v=[], omega=[], distance=[])
             self._integrate(batch, out)
             if out.stamp_ns:
-                self.history.add(out)
-                self.batch_pub.put(out)
+                self.history.add(out, self.batch_pub.put(out))
         self.log.info("caught up on %d row(s) before sim time %.3f s", sum(len(b.stamp_ns) for b in missed),
                       before_stamp_ns * 1e-9)
 

@@ -20,6 +20,7 @@ import math
 import queue
 import sys
 import time
+from dataclasses import dataclass
 
 from shared.contract.course import LAP_LEGS, lap_goals
 from shared.contract.keys import Keys
@@ -44,6 +45,7 @@ from shared.mesh.session import Interrupted
 
 SETTLE_S = 0.5  # sim s after the last goal before the final pose is taken
 CONTROLLER_BACK_TIMEOUT_S = 60.0  # wall s the mission waits for a controller that went away
+MARK_REPLY_TIMEOUT_S = 15.0  # wall s: the marker recorder waits up to 10 s for the poses of a stamp
 MARKERS_TIMEOUT_S = 30.0  # wall s the mission waits for the marker of every drive
 START_LABEL, END_LABEL = "mission start", "mission end"
 SEED_TABLE3 = {"true": Pose2D(x=-0.44, y=-0.29, theta=-0.31), "odom": Pose2D(x=-3.22, y=0.33, theta=1.43)}
@@ -62,8 +64,13 @@ class BoxesMission:
         self.status: ControllerStatus | None = None
         self.controller_present = False
         self.controller_lost = False  # went away since the goals were sent
+        self.handed: _Handed | None = None  # the goals the controller has now
+        self.finished: dict[str, int] = {}  # goal label -> the stamp its controller counted it done
+        self.sims: set[str] = set()  # the simulators' tokens now
+        self.sim_lost: str | None = None  # why the mission cannot go on
         bus.subscribe_to(keys.controller_status, ControllerStatus, self.inbox)
         bus.watch_tokens(keys.lockstep_participant("controller"), lambda _key, alive: self.inbox.put(alive))
+        bus.watch_tokens(keys.sims, lambda key, alive: self.inbox.put(_SimPresence(key, alive)))
 
     def _take_status(self, timeout: float = 0.05) -> None:
         """Keep the newest controller status (and the controller's presence) that arrives
@@ -76,18 +83,48 @@ class BoxesMission:
             if isinstance(event, bool):
                 self.controller_lost |= self.controller_present and not event
                 self.controller_present = event
-            elif self.status is None or event.stamp_ns >= self.status.stamp_ns:
-                self.status = event
+            elif isinstance(event, _SimPresence):
+                self._on_sim(event)
+            else:
+                self._note_progress(event)
+                if self.status is None or event.stamp_ns >= self.status.stamp_ns:
+                    self.status = event
             try:
                 event = self.inbox.get_nowait()
             except queue.Empty:
                 return
+
+    def _note_progress(self, status: ControllerStatus) -> None:
+        """Which of our goals the controller has done, and when (its status changes at the
+        tick a goal's drive ends: the stamp of the marker it asks for)."""
+        handed = self.handed
+        if handed is None or status.instance != handed.instance:
+            return
+        for label in handed.labels[:max(0, status.goals_done - handed.done_before)]:
+            self.finished.setdefault(label, status.stamp_ns)
+
+    def _hand(self, goals: list, reply: GoalsReply) -> None:
+        self.handed = _Handed(reply.instance, [goal.label for goal in goals], reply.goals_total - len(goals))
+
+    def _on_sim(self, event: _SimPresence) -> None:
+        """A simulator that goes away (or restarts: a new epoch, time and world from zero)
+        takes the mission's world with it: nothing to resume."""
+        if event.alive:
+            self.sims.add(event.key)
+            return
+        self.sims.discard(event.key)
+        if self.status is not None:
+            at = f" at sim time {self.status.stamp_ns * 1e-9:.1f} s"
+            self.sim_lost = (f"the simulator went away{at} (its world and time are gone with it, also if it is "
+                             "restarted): run the mission again")
 
     def _wait(self, condition, what: str, timeout: float, *, controller_needed: bool = False) -> None:
         deadline = time.monotonic() + timeout
         while not condition():
             if self.bus.stop.is_set():
                 raise Interrupted(f"mission: stopped while waiting for {what}")
+            if self.sim_lost is not None:
+                raise RuntimeError(self.sim_lost)
             if controller_needed and self.controller_lost:
                 raise ControllerLost()
             if time.monotonic() > deadline:
@@ -97,9 +134,7 @@ class BoxesMission:
     def _instant_at(self, stamp_ns: int, label: str, timeout: float) -> Instant:
         """A marker (true and odometry pose) of the tick at `stamp_ns`, once it has passed."""
         self._wait(lambda: self.status.stamp_ns >= stamp_ns, f"sim time {stamp_ns * 1e-9:.3f} s", timeout)
-        # Asked again while the marker recorder does not answer (restarting); it keeps one
-        # marker per stamp and label, so a request that went through twice counts once.
-        marker = self._request(self.keys.markers_mark, MarkRequest(stamp_ns=stamp_ns, label=label), Marker, 60.0)
+        marker = self._mark(stamp_ns, label)
         if marker.odom is None or marker.truth is None:
             raise RuntimeError(f"the marker recorder has no {'odometry' if marker.odom is None else 'true'} pose")
         return Instant(stamp_ns=marker.stamp_ns, true=marker.truth, odom=marker.odom)
@@ -107,6 +142,13 @@ class BoxesMission:
     def _request(self, key: str, request, reply_type, ready_timeout: float):
         """A request that waits for its service to come up (as under docker compose)."""
         return self.bus.request_when_answering(key, request, reply_type, timeout=ready_timeout)
+
+    def _mark(self, stamp_ns: int, label: str) -> Marker:
+        """A marker, asked again while the marker recorder does not answer (restarting); it
+        keeps one marker per stamp and label, so a request that went through twice counts
+        once. A reply can take as long as the recorder waits for the poses of the stamp."""
+        return self.bus.request_when_answering(self.keys.markers_mark, MarkRequest(stamp_ns=stamp_ns, label=label),
+                                               Marker, timeout=60.0, attempt_timeout=MARK_REPLY_TIMEOUT_S)
 
     def run(self, laps: int, *, timeout: float = 3600.0, ready_timeout: float = 60.0) -> MissionSummary | None:
         """The mission's figures; None if `bus.stop` was set first."""
@@ -133,6 +175,7 @@ class BoxesMission:
             reply = self.bus.request(self.keys.controller_goals, GoalsRequest(goals=goals, start_stamp_ns=start_ns),
                                      GoalsReply, timeout=10.0)
         self.controller_present = True  # it answered: from now on its going away counts
+        self._hand(goals, reply)
         initial = self._instant_at(start_ns, START_LABEL, 60.0)
         wall_start, sim_start = time.monotonic(), initial.stamp_ns
         start = (odom.x, odom.y, odom.theta)
@@ -167,7 +210,9 @@ class BoxesMission:
     def _resend_after_controller_loss(self, goals: list, start: tuple[float, float, float], markers_before: int,
                                       instance: int) -> tuple[int, GoalsReply] | None:
         """Wait for a controller; if it is a new one (restarted: its queue is gone), send it
-        the goals without a drive marker, the first re-aimed from the current pose:
+        the goals it had not done (no drive marker, not counted done in its status; a drive
+        counted done whose marker request died with it is marked now), the first re-aimed
+        from the current pose:
         (goals sent, its reply); None if the same controller came back (a link that went
         down and up) with its queue."""
         self.progress("mission: the controller went away; waiting for it to come back")
@@ -179,10 +224,17 @@ class BoxesMission:
         if self.status.instance == instance:
             self.progress("mission: the same controller is back, with its goals")
             return None
+        # The new controller has nothing to do: the robot stands while we look.
+        recorded = {m.label: m for m in self._request(self.keys.markers, None, MarkerList,
+                                                      CONTROLLER_BACK_TIMEOUT_S).markers[markers_before:]}
+        for label, stamp in self.finished.items():
+            if label not in recorded:
+                # Its drive ended, but the mark request died with the controller.
+                recorded[label] = self._mark(stamp, label)
+        left = [index for index, goal in enumerate(goals) if goal.label not in recorded]
+        # Held at one tick (briefly: the sim's lockstep timeout applies to us too) while the
+        # pose is read and the goals are sent.
         with LockstepHold(self.bus, self.keys, "mission") as now_ns:
-            recorded = {m.label: m for m in self._request(self.keys.markers, None, MarkerList,
-                                                          CONTROLLER_BACK_TIMEOUT_S).markers[markers_before:]}
-            left = [index for index, goal in enumerate(goals) if goal.label not in recorded]
             odom = self._odometry_at(now_ns)
             pose = (odom.x, odom.y, odom.theta)
             resent = []
@@ -192,13 +244,13 @@ class BoxesMission:
                 again = relative_goal(pose, target, goals[first].label)
                 if goal_steps(again)[1] < MIN_DISTANCE:
                     # Its drive ended before the controller could report it: mark it now.
-                    self.bus.request(self.keys.markers_mark, MarkRequest(stamp_ns=odom.stamp_ns,
-                                                                         label=goals[first].label), Marker, timeout=30)
+                    self._mark(odom.stamp_ns, goals[first].label)
                 resent = [Goal(x=again.x, y=again.y, theta=again.theta, label=again.label),
                           *(goals[index] for index in left[1:])]
             if resent:
                 reply = self._request(self.keys.controller_goals, GoalsRequest(goals=resent, start_stamp_ns=now_ns),
                                       GoalsReply, CONTROLLER_BACK_TIMEOUT_S)
+                self._hand(resent, reply)
             else:  # every drive is done: wait for the new controller to be idle
                 s = self.status
                 reply = GoalsReply(accepted=0, queue_length=0, goals_total=s.goals_total, instance=s.instance)
@@ -239,6 +291,22 @@ class BoxesMission:
         self.progress(f"lap {lap}/{goals // len(LAP_LEGS)}  goals {done}/{goals}  "
                       f"sim {sim:7.1f} s  wall {wall:6.1f} s  x{sim / wall if wall > 0 else 0:5.1f} real time  "
                       f"{status.current_action}")
+
+
+@dataclass(frozen=True)
+class _Handed:
+    """The goals of our last request to a controller: its instance, their labels in
+    order, and how many goals it had done before them."""
+
+    instance: int
+    labels: list[str]
+    done_before: int
+
+
+@dataclass(frozen=True)
+class _SimPresence:
+    key: str
+    alive: bool
 
 
 class ControllerLost(Exception):

@@ -123,6 +123,14 @@ class Keys:
     def lockstep_participant(self, name: str) -> str:
         return self._key(f"@lockstep/participants/{name}")
 
+    # the running simulator: a liveliness token per sim run (its epoch)
+    @property
+    def sims(self) -> str:
+        return self._key("sim/alive/*")
+
+    def sim_alive(self, epoch: int) -> str:
+        return self._key(f"sim/alive/{epoch}")
+
     @property
     def lockstep_horizons(self) -> str:
         return self._key("@lockstep/horizon/*")

@@ -9,6 +9,7 @@ wall-clock time except where a field says so.
 
 from __future__ import annotations
 
+import bisect
 import math
 from typing import Annotated
 
@@ -299,16 +300,17 @@ def rows_after(batches: list[StateBatch] | list[OdometryBatch], after_stamp_ns: 
         return None
     batch_type = type(batches[-1])
     columns = {name: [] for name in batch_columns(batch_type)}
-    newest = after_stamp_ns
+    newest, room = after_stamp_ns, max_rows
     for batch in batches:
-        for i, stamp in enumerate(batch.stamp_ns):
-            if stamp <= newest:
-                continue
-            if len(columns["stamp_ns"]) >= max_rows:
-                break
-            newest = stamp
-            for name, values in columns.items():
-                values.append(getattr(batch, name)[i])
+        start = bisect.bisect_right(batch.stamp_ns, newest)  # a batch's stamps ascend
+        end = min(len(batch.stamp_ns), start + room)
+        if start >= end:
+            continue
+        for name, values in columns.items():
+            values.extend(getattr(batch, name)[start:end])
+        newest, room = batch.stamp_ns[end - 1], room - (end - start)
+        if not room:
+            break
     scalars = {name: getattr(batches[-1], name) for name in BATCH_SCALARS if name in batch_type.__struct_fields__}
     return batch_type(**columns, **scalars)
 

@@ -6,41 +6,55 @@ its `odom/batch` rows (a `HistoryRequest`: the rows after a stamp). A consumer t
 restarts, or that sees rows missing (a tick number that does not follow the one before),
 asks for what it missed instead of integrating a gap or recording a hole. (zenoh-ext's
 advanced publisher cache was tried first: a subscriber declared while the sim streams
-got its history in some starts and not in others, measured with peers and clients.)
+got its history in some starts and not in others, with peers and with clients.)
 """
 
 from __future__ import annotations
 
 from collections import deque
 
+import msgspec
+
 from shared.contract.messages import HistoryRequest, OdometryBatch, StateBatch, rows_after
 from shared.mesh.bus import BadRequest, Bus
 
-# 2,000 batches are at least 200 s of sim time at 60 Hz (batches of 6 rows in closed loop,
-# of 30 in open loop), a few MB.
-HISTORY_BATCHES = 2_000
+HISTORY_ROWS = 36_000  # rows kept: 600 s of sim time at 60 Hz, about 4 MB encoded
 MAX_ROWS_PER_REPLY = 6_000
 
 
 class BatchHistory:
-    """The last `capacity` batches published on one stream, answered by stamp."""
+    """The batches published on one stream, as sent (encoded), answered by stamp; the
+    oldest go once more than `capacity` rows are kept. A batch can be a single row
+    (a sim that waits every tick), so the bound is in rows, and the batches are kept
+    encoded (about 110 bytes per row of state) and decoded only to answer."""
 
-    def __init__(self, capacity: int = HISTORY_BATCHES):
-        self.batches: deque[StateBatch | OdometryBatch] = deque(maxlen=capacity)
+    def __init__(self, batch_type: type[StateBatch | OdometryBatch], capacity: int = HISTORY_ROWS):
+        self.decoder = msgspec.msgpack.Decoder(batch_type)
+        self.capacity = capacity
+        self.batches: deque[tuple[int, int, bytes]] = deque()  # (newest stamp, rows, payload)
+        self.rows = 0
 
-    def add(self, batch: StateBatch | OdometryBatch) -> None:
-        self.batches.append(batch)
-
-    def clear(self) -> None:
-        self.batches.clear()
+    def add(self, batch: StateBatch | OdometryBatch, payload: bytes) -> None:
+        self.batches.append((batch.stamp_ns[-1], len(batch.stamp_ns), payload))
+        self.rows += len(batch.stamp_ns)
+        while self.rows > self.capacity:
+            self.rows -= self.batches.popleft()[1]
 
     def answer(self, request: HistoryRequest) -> StateBatch | OdometryBatch:
         if not 1 <= request.max_rows <= MAX_ROWS_PER_REPLY:
             raise BadRequest(f"max_rows must be between 1 and {MAX_ROWS_PER_REPLY}, got {request.max_rows}")
-        rows = rows_after(list(self.batches), request.after_stamp_ns, request.max_rows)
-        if rows is None:
+        if not self.batches:
             raise BadRequest("nothing published yet")
-        return rows
+        wanted, rows = [], 0
+        for newest, count, payload in self.batches:
+            if newest > request.after_stamp_ns:
+                wanted.append(self.decoder.decode(payload))
+                rows += count
+                if rows >= request.max_rows:
+                    break
+        if not wanted:  # nothing after: an empty batch of the stream's type
+            wanted = [self.decoder.decode(self.batches[-1][2])]
+        return rows_after(wanted, request.after_stamp_ns, request.max_rows)
 
 
 def fetch_history(bus: Bus, key: str, batch_type: type, after_stamp_ns: int, before_stamp_ns: int | None = None,
@@ -56,5 +70,5 @@ def fetch_history(bus: Bus, key: str, batch_type: type, after_stamp_ns: int, bef
         if wanted:
             batches.append(reply if wanted == count else rows_after([reply], after_stamp_ns, wanted))
             after_stamp_ns = reply.stamp_ns[wanted - 1]
-        if wanted < count or count < MAX_ROWS_PER_REPLY:
+        if wanted < count or not count:  # past `before_stamp_ns`, or nothing more
             return batches

@@ -324,17 +324,18 @@ class Bus:
 
     def request_when_answering(
         self, key: str, request: Message | None, reply_type: type[M], *, timeout: float,
-        alive: Callable[[], None] = lambda: None,
+        alive: Callable[[], None] = lambda: None, attempt_timeout: float = 2.0,
     ) -> M:
         """`request()`, asked again while nobody answers (a service still starting has no
-        queryable yet). An error reply raises at once; `alive()` may raise to give up early
-        (e.g. a service process that died); RequestError after `timeout` wall seconds
-        without an answer, Interrupted when `stop` is set."""
+        queryable yet); each attempt waits `attempt_timeout` for its reply. An error reply
+        raises at once; `alive()` may raise to give up early (e.g. a service process that
+        died); RequestError after `timeout` wall seconds without an answer, Interrupted
+        when `stop` is set."""
         deadline = time.monotonic() + timeout
         while True:
             alive()
             try:
-                return self.request(key, request, reply_type, timeout=min(2.0, timeout))
+                return self.request(key, request, reply_type, timeout=min(attempt_timeout, timeout))
             except RequestError as exc:
                 if "no reply" not in str(exc) or time.monotonic() > deadline:
                     raise
@@ -356,6 +357,17 @@ class Bus:
             on_change(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
 
         self._declared.append(self.session.liveliness().declare_subscriber(key, on_sample, history=True))
+
+    def tokens(self, key: str, *, timeout: float = 1.0) -> list[str]:
+        """The keys of the liveliness tokens alive on `key` now."""
+        replies: queue.SimpleQueue = queue.SimpleQueue()
+        self.session.liveliness().get(key, zenoh.handlers.Callback(replies.put, lambda: replies.put(_NO_MORE_REPLIES)),
+                                      timeout=timeout)
+        found = []
+        while (reply := replies.get()) is not _NO_MORE_REPLIES:
+            if reply.ok is not None:
+                found.append(str(reply.ok.key_expr))
+        return found
 
     def declare_token(self, key: str) -> Any:
         return self._declare(self.session.liveliness().declare_token(key))
@@ -383,8 +395,11 @@ class TypedPublisher:
     def __init__(self, publisher: zenoh.Publisher):
         self._publisher = publisher
 
-    def put(self, message: Message) -> None:
-        self._publisher.put(_encoder.encode(message))
+    def put(self, message: Message) -> bytes:
+        """Publish `message`; the payload as sent (for a publisher that keeps what it sent)."""
+        payload = _encoder.encode(message)
+        self._publisher.put(payload)
+        return payload
 
 
 def _error_text(payload: bytes) -> str:

@@ -7,7 +7,12 @@ measured) and the controller's state, all on the `sim_time` timeline (scene.py).
 
 Zenoh callbacks only queue the raw sample; the node's thread decodes (counted by the
 bus), buffers rows and sends them to Rerun as columns every half second (never the whole
-path again). SIGINT/SIGTERM flush the last batch and finalise the file, which then
+path again). Started late or restarted, it first fetches what the sim and the odometry
+still have from before (`sim/history`, `odom/history`), so a run is recorded from its
+start. A restarted recorder never truncates: it writes the next free segment
+(`mission.1.rrd`, ...) with the same recording id, and `rerun mission*.rrd` opens the
+segments as one recording; after a SIGKILL a segment has no footer, but what was sent
+(every FLUSH_EVERY_S) is on disk and reads back. SIGINT/SIGTERM flush the last batch and finalise the file, which then
 passes `rerun rrd verify`. A PNG of the two trajectories and the markers is written
 beside the recording for people without the viewer (picture.py).
 """
@@ -40,6 +45,7 @@ from shared.contract.messages import (
 )
 from shared.core.figures import heading_error, position_error
 from shared.core.history import StampedHistory
+from shared.mesh.batch_history import fetch_history
 from shared.mesh.bus import Bus, RawSample, RequestError
 from shared.mesh.service import Node, ServiceContext, add_service_arguments
 
@@ -118,6 +124,8 @@ class Recorder(Node):
         self.markers: list[Marker] = []
         self.last_action = ""
         self.last_state_ns = -1  # the newest row of the sim's state recorded
+        self.state_started = False  # a state batch came (and what came before was fetched)
+        self.odometry_started = False  # the same for odom/batch
         self.info: SimInfo | None = None
         self.next_flush = time.monotonic() + FLUSH_EVERY_S
 
@@ -195,7 +203,26 @@ class Recorder(Node):
         self._columns(f"world/robot/{role}").extend(stamps, x=x, y=y, theta=theta)
         self.paths[role].extend(zip(x, y, strict=True))
 
+    def _catch_up(self, key: str, batch_type: type, before_stamp_ns: int) -> list:
+        """The rows the publisher still has from before the first we got: a recorder
+        started (or restarted) late records the run from its start."""
+        try:
+            batches = fetch_history(self.bus, key, batch_type, -1, before_stamp_ns)
+        except RequestError as exc:
+            self.log.warning("no history before sim time %.3f s: %s", before_stamp_ns * 1e-9, exc)
+            return []
+        self.log.info("caught up on %d row(s) of %s before sim time %.3f s",
+                      sum(len(batch.stamp_ns) for batch in batches), key, before_stamp_ns * 1e-9)
+        return batches
+
     def _on_state(self, batch: StateBatch) -> None:
+        if not self.state_started:
+            self.state_started = True
+            for earlier in self._catch_up(self.keys.sim_history, StateBatch, batch.stamp_ns[0]):
+                self._record_state(earlier)
+        self._record_state(batch)
+
+    def _record_state(self, batch: StateBatch) -> None:
         fresh = [i for i, stamp in enumerate(batch.stamp_ns) if stamp > self.last_state_ns]
         if not fresh:
             return  # a tick published again
@@ -214,6 +241,13 @@ class Recorder(Node):
                 stamps, scalars=getattr(batch, f"command_{side}")[first:])
 
     def _on_odometry(self, batch: OdometryBatch) -> None:
+        if not self.odometry_started:
+            self.odometry_started = True  # (a first batch at stamp 0 finds an empty history)
+            for earlier in self._catch_up(self.keys.odom_history, OdometryBatch, batch.stamp_ns[0]):
+                self._record_odometry(earlier)
+        self._record_odometry(batch)
+
+    def _record_odometry(self, batch: OdometryBatch) -> None:
         self._poses("estimated", batch.stamp_ns, batch.x, batch.y, batch.theta)
         for stamp, x, y, theta in zip(batch.stamp_ns, batch.x, batch.y, batch.theta, strict=True):
             self.odom.add(stamp, (x, y, theta))

@@ -123,6 +123,17 @@ class _Rows:
             values.clear()
 
 
+class SecondSimulator(RuntimeError):
+    """Another simulator serves the same robot name."""
+
+
+@dataclass(frozen=True)
+class OtherSim:
+    """Another simulator's token appeared for our robot (its epoch)."""
+
+    epoch: int
+
+
 @dataclass(frozen=True)
 class ParticipantChange:
     """A lockstep participant's liveliness token appeared or vanished."""
@@ -179,12 +190,16 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise ConfigError(str(exc)) from exc
     with ServiceContext(args, "sim", hub=True) as ctx:
+        running = ctx.bus.tokens(ctx.keys.sims)
+        if running:
+            raise ConfigError(f"another simulator already serves robot {args.robot!r} ({running[0]}); "
+                              "give this one another --robot")
         simulator = Simulator(ctx.bus, ctx.keys, ctx.stop, pacing,
                               lambda: Physics(robot, physics_hz=pacing.physics_hz, gui=args.gui, world=args.world),
                               world=args.world, limits=limits)
         try:
             simulator.run()
-        except LockstepStalled as exc:
+        except (LockstepStalled, SecondSimulator) as exc:
             simulator.log.error("%s", exc)
             return 1
         finally:
@@ -218,7 +233,7 @@ class Simulator(Node):
         self.early: dict[str, Horizon] = {}  # promises that came before their participant's token
         self.wake: dict[str, int] = {}  # participant -> the stamp whose state it wants as soon as it is there
         self.rows = _Rows()
-        self.history = BatchHistory()  # the recent batches, for `sim/history`
+        self.history = BatchHistory(StateBatch)  # the recent batches, for `sim/history`
         self.newest: tuple | None = None  # the newest row, for publishing it again
         self.applied = (0.0, 0.0)  # the wheel rates of the step that ends at the next row
         self.record()  # tick 0, published when the loop starts
@@ -236,6 +251,10 @@ class Simulator(Node):
         self.serve_stats()
         bus.watch_tokens(keys.lockstep_participants, lambda key, alive: self.inbox.put(
             ParticipantChange(key.rsplit("/", 1)[-1], alive)))
+        self.on(OtherSim, self._on_other_sim)
+        bus.watch_tokens(keys.sims, lambda key, alive: self.inbox.put(OtherSim(int(key.rsplit("/", 1)[-1])))
+                         if alive and key != keys.sim_alive(self.epoch) else None)
+        bus.declare_token(keys.sim_alive(self.epoch))
 
     # -- time --------------------------------------------------------------------------
 
@@ -346,6 +365,16 @@ class Simulator(Node):
             self.wake[name] = horizon.wake_ns
         self.barrier.promise(name, horizon.until_ns)
 
+    def _on_other_sim(self, other: OtherSim) -> None:
+        """Two simulators of one robot would interleave their streams: the younger one
+        (the larger epoch) stops, the older one goes on and says so."""
+        if other.epoch > self.epoch:
+            self.log.error("a second simulator (epoch %d) started for robot %r: it will stop", other.epoch,
+                           self.keys.robot)
+            return
+        raise SecondSimulator(f"another simulator (epoch {other.epoch}) already serves robot {self.keys.robot!r}: "
+                              "stopping; give this one another --robot")
+
     def _on_participant(self, change: ParticipantChange) -> None:
         if change.alive and self.barrier.join(change.name):
             self.log.info("lockstep participant joined: %s", change.name)
@@ -395,8 +424,7 @@ class Simulator(Node):
         if not len(self.rows):
             return
         batch = self.rows.batch(self.joint_names, self.epoch)
-        self.history.add(batch)
-        self.state_pub.put(batch)
+        self.history.add(batch, self.state_pub.put(batch))
         self.rows.clear()
         self._publish_per_tick()
 

@@ -1,0 +1,24 @@
+"""Reading the recorder's .rrd files back: with rerun.chunk, and with `rerun rrd verify`."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pyarrow
+import rerun.chunk as rc
+
+
+def verify(path: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(path)],
+                          capture_output=True, text=True, timeout=120)
+
+
+def stamps_of(path: Path, entity: str) -> list[int]:
+    """The sim_time of every temporal row of `entity` (a file without its footer reads too)."""
+    stamps = []
+    for chunk in rc.RrdReader(path).stream():
+        if chunk.entity_path == entity and not chunk.is_static:
+            stamps += chunk.to_record_batch().column("sim_time").cast(pyarrow.int64()).to_pylist()
+    return stamps

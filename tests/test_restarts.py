@@ -1,0 +1,159 @@
+"""Services killed with SIGKILL mid-mission and started again by `wheelmesh up`: what each
+restart keeps, measured against an uninterrupted run of the same lap (README, "Faults and
+what survives them")."""
+
+from __future__ import annotations
+
+import random
+import time
+
+import pytest
+from recordings import stamps_of, verify
+
+from conftest import FaultedRun, LocalMesh, run_cli
+
+pytestmark = pytest.mark.integration
+
+DRIVES = [f"lap 1 leg {leg}" for leg in range(1, 5)]
+CAUGHT_UP = "of wheelmesh/diffbot/sim/history"  # the recorder's log line after fetching the sim's rows
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory) -> dict[str, dict]:
+    """summary.json of one lap without faults, per controller mode."""
+    runs = {}
+    for mode in ("open-loop", "closed-loop"):
+        run = FaultedRun(tmp_path_factory.mktemp(mode), "--mode", mode)
+        status, err, summary, _markers = run.finish()
+        assert status == 0, err[-2000:]
+        runs[mode] = summary
+    return runs
+
+
+def assert_every_tick(stamps: set[int]) -> None:
+    ticks = {round(stamp * 60e-9) for stamp in stamps}
+    missing = sorted(set(range(max(ticks) + 1)) - ticks)
+    assert not missing, f"{len(missing)} ticks in no segment, from {missing[0]} to {missing[-1]}"
+
+
+def drive_labels(markers: list[dict]) -> list[str]:
+    return sorted(m["label"] for m in markers if m["label"] in DRIVES)
+
+
+def test_a_killed_odometry_resumes_to_the_last_bit(tmp_path, uninterrupted):
+    run = FaultedRun(tmp_path)
+    killed_at = run.kill_at(40.0, "odometry")
+    status, err, summary, markers = run.finish()
+    assert status == 0, err[-2000:]
+    # Checkpoint + the rows it missed from sim/history: the same odometry as without the fault.
+    reference = uninterrupted["open-loop"]
+    for frame in ("true", "odom"):
+        assert summary["final"][frame] == reference["final"][frame]
+    assert summary["closure"] == reference["closure"]
+    assert drive_labels(markers) == DRIVES
+    log = (run.run_dir / "odometry.log").read_text()
+    assert "resumed from the checkpoint" in log and "caught up on" in log
+    print(f"odometry killed at sim time {killed_at:.1f} s: final odometry identical to the uninterrupted run")
+
+
+def test_a_killed_marker_recorder_loses_no_marker(tmp_path, uninterrupted):
+    run = FaultedRun(tmp_path)
+    run.kill_at(70.0, "markers")
+    status, err, summary, markers = run.finish()
+    assert status == 0, err[-2000:]
+    assert drive_labels(markers) == DRIVES  # each drive once: retried marks are not doubled
+    assert [m["index"] for m in markers] == list(range(len(markers)))
+    assert summary["markers"] == 4
+    assert summary["closure"] == uninterrupted["open-loop"]["closure"]
+
+
+def test_a_killed_controller_is_replaced_and_the_lap_completes(tmp_path, uninterrupted):
+    run = FaultedRun(tmp_path, "--mode", "closed-loop")
+    run.kill_at(60.0, "controller")
+    status, err, summary, markers = run.finish()
+    assert status == 0, err[-2000:]
+    assert "goal(s) sent again" in err
+    assert drive_labels(markers) == DRIVES
+    reference = uninterrupted["closed-loop"]["closure"]
+    for figure in ("true_distance_from_start_m", "odom_error_m"):
+        assert abs(summary["closure"][figure] - reference[figure]) < 0.01, (figure, summary["closure"], reference)
+    print(f"closed loop, controller killed: robot {summary['closure']['true_distance_from_start_m']:.4f} m "
+          f"from its start (uninterrupted {reference['true_distance_from_start_m']:.4f} m)")
+
+
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")  # the killed segment: expected
+def test_a_killed_recorder_continues_in_a_new_segment_and_keeps_what_it_wrote(tmp_path):
+    run = FaultedRun(tmp_path)
+    caught_up = run.log_count("recorder", CAUGHT_UP)
+    killed_at = run.kill_at(60.0, "recorder")
+    first = run.run_dir / "mission.rrd"
+    size_at_kill = first.stat().st_size
+    run.wait_log("recorder", CAUGHT_UP, caught_up)  # the restarted one has fetched what it missed
+    status, err, summary, _markers = run.finish()
+    assert status == 0, err[-2000:]
+    second = run.run_dir / "mission.1.rrd"
+    assert first.stat().st_size == size_at_kill > 10_000  # never truncated
+    assert verify(second).returncode == 0
+    assert verify(first).returncode != 0  # killed: no footer, but its chunks read back
+    before = stamps_of(first, "/world/trajectory/true")
+    after = stamps_of(second, "/world/trajectory/true")
+    assert before  # what was sent up to its last flush (every 0.5 s of wall time) before the kill
+    ticks = set(before) | set(after)
+    assert summary["final"]["stamp_ns"] in ticks
+    assert_every_tick(ticks)
+    print(f"recorder killed at sim time {killed_at:.1f} s: the first segment reads back up to "
+          f"{max(before) * 1e-9:.1f} s, both together hold all {len(ticks)} ticks")
+
+
+def test_a_restarted_sim_stops_the_mission_with_one_line(tmp_path):
+    run = FaultedRun(tmp_path, "--mode", "closed-loop")
+    run.kill_at(40.0, "sim")
+    run.mission.wait(timeout=60)
+    # `up` starts it again: a new epoch, which the odometry takes as encoders from zero.
+    run.wait_log("odometry", "the simulator restarted", 0)
+    status, err, _summary, _markers = run.finish()
+    assert status == 1
+    assert [line for line in err.splitlines() if "error" in line] == [
+        next(line for line in err.splitlines() if line.startswith("wheelmesh mission: error: the simulator went away"))]
+    assert "Traceback" not in err
+
+
+def test_a_second_sim_for_the_same_robot_is_refused(mesh: LocalMesh):
+    mesh.start_sim()
+    mesh.wait_until_answering("sim")
+    started = time.monotonic()
+    second = run_cli("sim", "--connect", mesh.endpoint, "--listen", "tcp/127.0.0.1:0", timeout=60)
+    assert second.returncode == 2
+    assert "another simulator already serves robot 'diffbot'" in second.stderr
+    assert second.stderr.strip().splitlines()[-1].startswith("wheelmesh sim: error: another simulator")
+    assert "Traceback" not in second.stderr
+    print(f"second sim refused in {time.monotonic() - started:.1f} s (process start included)")
+
+
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")  # the killed recorder's segment
+def test_chaos_one_lap_with_every_consumer_killed_once(tmp_path, uninterrupted):
+    """Odometry, controller, markers and recorder each SIGKILLed once at seeded sim times."""
+    rng = random.Random(12)
+    victims = ["odometry", "controller", "markers", "recorder"]
+    rng.shuffle(victims)
+    times = sorted(rng.uniform(25, 125) for _ in victims)
+    run = FaultedRun(tmp_path, "--mode", "closed-loop")
+    caught_up = run.log_count("recorder", CAUGHT_UP)
+    for victim, at in zip(victims, times, strict=True):
+        run.kill_at(at, victim)
+        run.wait_answering(victim)
+    run.wait_log("recorder", CAUGHT_UP, caught_up)
+    status, err, summary, markers = run.finish()
+    assert status == 0, err[-2000:]
+    assert drive_labels(markers) == DRIVES
+    reference = uninterrupted["closed-loop"]["closure"]
+    assert abs(summary["closure"]["true_distance_from_start_m"] - reference["true_distance_from_start_m"]) < 0.01
+    segments = sorted(run.run_dir.glob("mission*.rrd"))
+    assert len(segments) == 2
+    ticks = set()
+    for segment in segments:
+        ticks |= set(stamps_of(segment, "/world/trajectory/true"))
+    assert_every_tick(ticks)
+    print(f"chaos: killed {', '.join(f'{v} at {t:.0f} s' for v, t in zip(victims, times, strict=True))}; "
+          f"closure {summary['closure']['true_distance_from_start_m']:.4f} m "
+          f"(uninterrupted {reference['true_distance_from_start_m']:.4f} m)")
