@@ -49,7 +49,8 @@ def stamp(tick: int) -> int:
 
 
 def state(ticks: list[int], *, wheels: list[tuple[float, float]] | None = None,
-          poses: list[tuple[float, float, float]] | None = None) -> StateBatch:
+          poses: list[tuple[float, float, float]] | None = None, contacts: list[str] | None = None,
+          epoch: int = 0) -> StateBatch:
     n = len(ticks)
     wheels = wheels or [(0.0, 0.0)] * n
     poses = poses or [(0.0, 0.0, 0.0)] * n
@@ -58,7 +59,8 @@ def state(ticks: list[int], *, wheels: list[tuple[float, float]] | None = None,
         left_position=[w[0] for w in wheels], right_position=[w[1] for w in wheels],
         left_velocity=[0.0] * n, right_velocity=[0.0] * n,
         x=[p[0] for p in poses], y=[p[1] for p in poses], theta=[p[2] for p in poses],
-        v=[0.0] * n, omega=[0.0] * n, command_left=[0.0] * n, command_right=[0.0] * n, contacts=[[]] * n)
+        v=[0.0] * n, omega=[0.0] * n, command_left=[0.0] * n, command_right=[0.0] * n,
+        contacts=[contacts or []] * n, epoch=epoch)
 
 
 def odometry(ticks: list[int], x: float = 0.0) -> OdometryBatch:
@@ -342,3 +344,62 @@ def test_a_stamp_no_int64_holds_is_refused_where_it_enters(bus, tmp_path):
     bus.put_bytes(KEYS.state, msgspec.msgpack.encode({**msgspec.structs.asdict(state([0])), "stamp_ns": [2**63]}))
     node.handle_pending()
     assert bus.malformed == {KEYS.state: 1} and node.truth.latest_stamp is None
+
+
+# -- faults: values checked where they enter -----------------------------------------------
+
+
+def test_a_wheel_command_stamped_far_from_sim_time_is_refused_and_pins_nothing(bus, sim):
+    bus.put(KEYS.cmd_wheels, WheelCommand(left=5.0, right=5.0, stamp_ns=2**63 - 1))
+    bus.put(KEYS.cmd_wheels, WheelCommand(left=1.0, right=1.0, stamp_ns=sim.stamp_ns))
+    sim.handle_pending()
+    assert bus.malformed == {"cmd/wheels (stamp outside the window)": 1}
+    assert (sim.command.left, sim.command.right) == (1.0, 1.0)  # the next honest command still wins
+
+
+def test_a_state_batch_from_far_ahead_is_refused_and_a_new_sim_run_drops_the_goals(bus):
+    node = controller(bus)
+    bus.query(KEYS.controller_goals, GoalsRequest(goals=[Goal(x=100.0, y=0.0)]))
+    node.handle_pending()
+    sim_at(node, bus, 0)
+    promised = len(promises(bus))
+    bus.put(KEYS.state, state([10**6]))  # a forged tick: would make every real one look old
+    node.handle_pending()
+    node.after_event()
+    assert bus.malformed == {"state (tick jump)": 1} and len(promises(bus)) == promised
+    sim_at(node, bus, *range(1, 31))
+    assert node.sim_tick == 30
+    bus.put(KEYS.state, state([0], epoch=7))  # the sim restarted: time from zero, a new world
+    node.handle_pending()
+    node.after_event()
+    assert node.executor.idle and node.sim_tick == 0
+    assert promises(bus)[-1].until_ns == stamp(1)  # idle, tick by tick, on the new sim's time
+
+
+def test_a_closed_loop_goal_that_makes_no_progress_is_aborted_naming_what_it_touches(bus):
+    node = controller(bus, CLOSED_LOOP, control_period=6)
+    bus.query(KEYS.controller_goals, GoalsRequest(goals=[Goal(x=1.0, y=0.0, label="leg")]))
+    node.handle_pending()
+    for start in range(0, 7 * 60, 6):  # 7 s of sim time; the odometry never moves (wheels slip on a box)
+        bus.put(KEYS.odom_batch, odometry(list(range(start, start + 6))))
+        bus.put(KEYS.state, state(list(range(start, start + 6)), contacts=["box_north"]))
+        node.handle_pending()
+        node.after_event()
+    status = bus.last(KEYS.controller_status)
+    assert status.aborted.startswith("goal 0 (leg) made no progress for 5 s of sim time")
+    assert status.aborted.endswith("touching box_north") and status.current_action == "idle"
+    assert promises(bus)[-1].commands[-1].left == 0.0
+
+
+def test_requests_with_values_outside_the_world_or_oversized_labels_get_error_replies(bus, sim, tmp_path):
+    node = MarkerService(bus, KEYS, threading.Event(), tmp_path / "markers.jsonl", [])
+    mark = bus.query(KEYS.markers_mark, MarkRequest(stamp_ns=0, label="x" * 201))
+    node.handle_pending()
+    assert mark.error == "label of 201 characters; at most 200"
+    reset = bus.query(KEYS.sim_reset, ResetRequest(x=1e6, y=0.0))
+    sim.handle_pending()
+    assert reset.error == "reset pose (1e+06, 0) is off the floor (|x|, |y| <= 50 m)"
+    goals = controller(bus)
+    long_label = bus.query(KEYS.controller_goals, GoalsRequest(goals=[Goal(x=1.0, y=0.0, label="y" * 500)]))
+    goals.handle_pending()
+    assert long_label.error == "goal 0: label of 500 characters; at most 200; no goal was queued"

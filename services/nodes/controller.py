@@ -43,6 +43,7 @@ from shared.contract.params import ParamsError, load_params
 from shared.core.goal_executor import CLOSED_LOOP, MODES, OPEN_LOOP, GoalExecutor
 from shared.core.history import StampedHistory
 from shared.core.inverse_kinematics import DRIVE_WHEEL_SPEED, ROTATE_WHEEL_SPEED, GoalError, validate_goal
+from shared.core.stall import DEFAULT_STALL_TIMEOUT_S, StallWatch
 from shared.core.timebase import Timebase
 from shared.mesh.bus import Answer, BadRequest, Bus
 from shared.mesh.lockstep import LockstepParticipant, latest_odometry
@@ -55,6 +56,7 @@ RECENT_ODOM = 600  # odometry rows kept by stamp (10 s at 60 Hz)
 STATUS_PERIOD_NS = 500_000_000  # sim time between status messages when nothing changes
 OPEN_LOOP_LOOKAHEAD_TICKS = 600  # the furthest an open-loop promise reaches (10 s at 60 Hz)
 DEFAULT_CONTROL_PERIOD_TICKS = 6  # closed loop: 10 Hz over 60 Hz state; see the README's Performance section
+MAX_TICK_JUMP = 3600  # ticks (60 s): a state batch further ahead than this is refused
 MARK_TIMEOUT_S = 15.0  # wall s a mark request waits for its reply (the recorder waits for the poses)
 MARK_RETRY_S = 1.0  # wall s before a failed mark request is sent again
 MARK_GIVE_UP_S = 120.0  # wall s after its first attempt a mark is given up (logged)
@@ -69,6 +71,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--drive-wheel-speed", type=float, default=DRIVE_WHEEL_SPEED, help="rad/s")
     parser.add_argument("--rotate-wheel-speed", type=float, default=ROTATE_WHEEL_SPEED, help="rad/s")
     parser.add_argument("--no-markers", action="store_true", help="do not call markers/mark after each FORWARD")
+    parser.add_argument("--stall-timeout", type=float, default=DEFAULT_STALL_TIMEOUT_S, metavar="SIM_S",
+                        help="closed loop: abort the goals when one makes no progress for this long "
+                             f"(default {DEFAULT_STALL_TIMEOUT_S:g} s of sim time; 0: never)")
     parser.add_argument("--control-period", type=int, default=DEFAULT_CONTROL_PERIOD_TICKS, metavar="TICKS",
                         help="closed loop: ticks per control period, also its latency (default "
                              f"{DEFAULT_CONTROL_PERIOD_TICKS}; 1: every tick, on the previous tick's odometry)")
@@ -84,22 +89,26 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError(f"--{flag.replace('_', '-')} must be in (0, 50] rad/s")
     if not 1 <= args.control_period <= 600:
         raise ConfigError("--control-period must be between 1 and 600 ticks")
+    if not 0 <= args.stall_timeout <= 3600:
+        raise ConfigError("--stall-timeout must be between 0 (never) and 3600 s")
     executor = GoalExecutor(params.geometry, k_f=params.k_f, k_r=params.k_r, mode=args.control_mode,
                             drive_wheel_speed=args.drive_wheel_speed, rotate_wheel_speed=args.rotate_wheel_speed)
     with ServiceContext(args, "controller") as ctx:
         ControllerService(ctx.bus, ctx.keys, ctx.stop, executor, mark=not args.no_markers,
-                          control_period=args.control_period).run()
+                          control_period=args.control_period, stall_timeout_s=args.stall_timeout).run()
     return 0
 
 
 class ControllerService(Node):
     def __init__(self, bus: Bus, keys: Keys, stop: threading.Event, executor: GoalExecutor, *, mark: bool = True,
-                 control_period: int = DEFAULT_CONTROL_PERIOD_TICKS):
+                 control_period: int = DEFAULT_CONTROL_PERIOD_TICKS,
+                 stall_timeout_s: float = DEFAULT_STALL_TIMEOUT_S):
         super().__init__("controller", bus, keys, stop)
         self.executor = executor
         self.mark = mark
         self.control_period = control_period
         self.timebase: Timebase | None = None  # from sim/info, with the first batch
+        self.epoch: int | None = None  # the sim run we follow (StateBatch.epoch)
         self.sim_tick = -1  # the newest tick the sim has published
         self.sim_stamp_ns = -1
         self.next_tick: int | None = None  # the first tick not promised yet
@@ -112,6 +121,9 @@ class ControllerService(Node):
         self.last_status_ns = 0
         self.status_pub = bus.publisher(keys.controller_status)
         self.instance = time.time_ns()  # this process (a restarted controller has lost its goals)
+        self.stall = StallWatch(int(stall_timeout_s * 1e9)) if stall_timeout_s > 0 else None
+        self.contacts: list[str] = []  # what touched the robot at the newest tick
+        self.aborted = ""  # why the last goals were dropped
         self.mark_retries: list[tuple[float, MarkRequest, float]] = []  # (due, request, first attempt), wall s
         self.on(Answer, self._on_mark_answer)
         self.subscribe(keys.state, StateBatch, self._on_state)
@@ -125,6 +137,12 @@ class ControllerService(Node):
     # -- what the sim and the odometry say ---------------------------------------------------
 
     def _on_state(self, batch: StateBatch) -> None:
+        if batch.epoch != self.epoch:
+            self._follow_new_sim(batch.epoch)
+        elif self.sim_tick >= 0 and batch.tick[0] > self.sim_tick + MAX_TICK_JUMP:
+            # Ticks come one after the other: this is no state of our sim's run.
+            self.bus.count_malformed("state (tick jump)", f"tick {batch.tick[0]} after {self.sim_tick}: skipped")
+            return
         if self.timebase is None:
             info = self.bus.request(self.keys.sim_info, None, SimInfo, timeout=5.0)
             self.timebase = Timebase(info.physics_hz, info.control_hz)
@@ -132,10 +150,22 @@ class ControllerService(Node):
             self.lockstep.answer_repeat()  # the sim publishes a tick again while it waits on it
             return
         self.sim_tick, self.sim_stamp_ns = batch.tick[-1], batch.stamp_ns[-1]
+        self.contacts = batch.contacts[-1]
         if self.next_tick is None:
             self.next_tick = self.sim_tick  # the first tick we may still decide
         while self.reports and self.reports[0][0] <= self.sim_stamp_ns:
             self._report(self.reports.popleft()[1])
+
+    def _follow_new_sim(self, epoch: int) -> None:
+        """A (re)started sim: its time begins again at zero and its world is new, so what
+        was planned for the old one is dropped."""
+        if self.epoch is not None:
+            self.log.warning("the simulator restarted: %d goal(s) dropped; following its new time",
+                             self.executor.abort())
+            self.timebase, self.next_tick, self.sim_tick, self.sim_stamp_ns = None, None, -1, -1
+            self.odom, self.newest_odom = StampedHistory(RECENT_ODOM), None
+            self.reports.clear()
+        self.epoch = epoch
 
     def _on_odometry(self, batch: OdometryBatch) -> None:
         for odom in odometry_rows(batch):
@@ -192,15 +222,27 @@ class ControllerService(Node):
         stamp = self.timebase.tick_stamp_ns(tick)
         left, right, finished = self.executor.step(stamp, pose)
         e = self.executor
-        state = (e.queue_length, e.current, e.goals_done, e.goals_total)
+        if pose is not None and self.stall is not None and (remaining := e.remaining(pose)) is not None \
+                and self.stall.update(stamp, e.current_goal[0], remaining):
+            self._abort(stamp)
+            left = right = 0.0
+        state = (e.queue_length, e.current, e.goals_done, e.goals_total, self.aborted)
         if state != self.last_status_state or stamp - self.last_status_ns >= STATUS_PERIOD_NS:
             self.last_status_state, self.last_status_ns = state, stamp
             self.reports.append((stamp, ControllerStatus(
                 stamp_ns=stamp, mode=e.mode, queue_length=e.queue_length, current_action=e.current,
                 goals_done=e.goals_done, goals_total=e.goals_total, actions_done=e.actions_done,
-                left=left, right=right, instance=self.instance)))
+                left=left, right=right, instance=self.instance, aborted=self.aborted)))
         self.reports.extend((event.stamp_ns, event) for event in finished)
         return stamp, left, right
+
+    def _abort(self, stamp_ns: int) -> None:
+        index, label = self.executor.current_goal
+        touching = f"; touching {', '.join(self.contacts)}" if self.contacts else ""
+        self.aborted = (f"goal {index}{f' ({label})' if label else ''} made no progress for "
+                        f"{self.stall.stalled_s:g} s of sim time (at {stamp_ns * 1e-9:.1f} s){touching}")
+        dropped = self.executor.abort()
+        self.log.error("%s: %d goal(s) dropped", self.aborted, dropped)
 
     def _pose_for(self, tick: int) -> tuple[bool, tuple[float, float, float] | None]:
         """Closed loop: (found, the odometry pose one control period before `tick`):
@@ -280,6 +322,7 @@ class ControllerService(Node):
         except GoalError as exc:
             raise BadRequest(f"{exc}; no goal was queued") from exc
         self.executor.add_goals(request.goals, not_before_ns=request.start_stamp_ns)
+        self.aborted = ""
         self.log.info("queued %d goal(s); %d in total", len(request.goals), self.executor.goals_total)
         return GoalsReply(accepted=len(request.goals), queue_length=self.executor.queue_length,
                           goals_total=self.executor.goals_total, instance=self.instance)

@@ -39,6 +39,7 @@ from shared.mesh.service import ConfigError, Node, ServiceContext, add_service_a
 log = logging.getLogger("wheelmesh.markers")
 WAIT_FOR_POSES_S = 10.0  # wall s a mark waits for the poses of its stamp (e.g. an odometry restarting)
 POSE_DEPTH = 20_000  # poses kept per stream: 333 s of sim time at 60 Hz (a restarted odometry catches up on minutes)
+MAX_LABEL_CHARS = 200
 FETCH_RETRY_S = 0.5  # wall s between looks into the publishers' histories for a missing pose
 FETCH_TIMEOUT_S = 1.0
 
@@ -113,6 +114,9 @@ class MarkerService(Node):
             request = event.request()
         except BadRequest as exc:
             event.reply_error(str(exc))
+            return
+        if len(request.label) > MAX_LABEL_CHARS:
+            event.reply_error(f"label of {len(request.label)} characters; at most {MAX_LABEL_CHARS}")
             return
         stamp = request.stamp_ns
         if stamp is None:

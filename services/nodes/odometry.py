@@ -38,6 +38,7 @@ from shared.contract.messages import (
     ResetRequest,
     StateBatch,
     Transform,
+    reset_pose_problem,
     yaw_to_quaternion,
 )
 from shared.contract.params import ParamsError, RobotParams, load_params
@@ -221,8 +222,8 @@ class OdometryService(Node):
         ))
 
     def _reset(self, request: ResetRequest) -> Odometry:
-        if not all(math.isfinite(value) for value in (request.x, request.y, request.theta)):
-            raise BadRequest(f"reset pose must be finite, got ({request.x}, {request.y}, {request.theta})")
+        if problem := reset_pose_problem(request):
+            raise BadRequest(problem)
         self.odometry.reset(request.x, request.y, request.theta)
         if request.after_stamp_ns is not None:
             # From this stamp on, whatever is still on its way from before: deterministic.

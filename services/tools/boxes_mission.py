@@ -36,6 +36,7 @@ from shared.contract.messages import (
     Pose2D,
     ResetReply,
     ResetRequest,
+    SimInfo,
 )
 from shared.contract.summary import Instant, MissionSummary, summarise
 from shared.core.inverse_kinematics import MIN_DISTANCE, compose, goal_steps, relative_goal
@@ -45,6 +46,9 @@ from shared.mesh.session import Interrupted
 
 SETTLE_S = 0.5  # sim s after the last goal before the final pose is taken
 CONTROLLER_BACK_TIMEOUT_S = 60.0  # wall s the mission waits for a controller that went away
+LAP_SIM_S = 140.0  # sim s of one lap, closed loop (the longer mode: 136 s measured)
+SLOWEST_FAST_FACTOR = 5.0  # the slowest real-time factor "as fast as possible" is expected to reach
+START_UP_S = 120.0
 MARK_REPLY_TIMEOUT_S = 15.0  # wall s: the marker recorder waits up to 10 s for the poses of a stamp
 MARKERS_TIMEOUT_S = 30.0  # wall s the mission waits for the marker of every drive
 START_LABEL, END_LABEL = "mission start", "mission end"
@@ -150,8 +154,9 @@ class BoxesMission:
         return self.bus.request_when_answering(self.keys.markers_mark, MarkRequest(stamp_ns=stamp_ns, label=label),
                                                Marker, timeout=60.0, attempt_timeout=MARK_REPLY_TIMEOUT_S)
 
-    def run(self, laps: int, *, timeout: float = 3600.0, ready_timeout: float = 60.0) -> MissionSummary | None:
-        """The mission's figures; None if `bus.stop` was set first."""
+    def run(self, laps: int, *, timeout: float | None = None, ready_timeout: float = 60.0) -> MissionSummary | None:
+        """The mission's figures; None if `bus.stop` was set first. `timeout`: wall s for
+        the goals (default: from the mission's length and the sim's pace, `expected_wall_s`)."""
         try:
             return self._run(laps, timeout, ready_timeout)
         except Interrupted as exc:
@@ -163,6 +168,9 @@ class BoxesMission:
         if self.status.current_action != "idle":
             raise RuntimeError("the controller is busy with other goals; wait for it or restart it")
         markers_before = len(self._request(self.keys.markers, None, MarkerList, ready_timeout).markers)
+        if timeout is None:
+            info = self._request(self.keys.sim_info, None, SimInfo, ready_timeout)
+            timeout = expected_wall_s(laps, info.realtime_factor)
         goals = lap_goals(laps)
         # Hold a lockstep sim at one tick while the world, the odometry and the goals are
         # set: the run then starts at the same instant whatever the requests' timing.
@@ -185,6 +193,8 @@ class BoxesMission:
         def done() -> bool:
             nonlocal last_report
             s = self.status
+            if s.aborted and s.instance == reply_now.instance:
+                raise RuntimeError(f"the controller aborted the mission: {s.aborted}")
             if time.monotonic() - last_report > 1.0:
                 last_report = time.monotonic()
                 # Goals done before this controller got them, and by it since.
@@ -307,6 +317,14 @@ class _Handed:
 class _SimPresence:
     key: str
     alive: bool
+
+
+def expected_wall_s(laps: int, realtime_factor: float) -> float:
+    """A generous bound on the wall time of `laps` laps: the sim time of a closed-loop lap
+    at the sim's pace, or at SLOWEST_FAST_FACTOR when it runs as fast as it can (10 laps
+    run at x60-x110 on 2 cores), plus start-up; a stalled goal is aborted long before."""
+    factor = realtime_factor if realtime_factor > 0 else SLOWEST_FAST_FACTOR
+    return START_UP_S + laps * LAP_SIM_S / factor
 
 
 class ControllerLost(Exception):

@@ -29,7 +29,9 @@ log = logging.getLogger("wheelmesh.demo")
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_mesh_arguments(parser, realtime_default=0.0)  # minutes, not the seed's 21
     parser.add_argument("--laps", type=int, default=10, help="laps around the boxes (default 10)")
-    parser.add_argument("--timeout", type=float, default=3600.0, help="wall seconds before giving up")
+    parser.add_argument("--timeout", type=float, default=None,
+                        help="wall seconds for the goals before giving up (default: from the laps and the sim's "
+                             "pace, e.g. 400 s for 10 laps as fast as possible, 1520 s for 10 laps in real time)")
     parser.add_argument("--calibrate", action="store_true",
                         help="run `wheelmesh calibrate` on this robot first and use its calibration.toml")
 
@@ -37,6 +39,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if not 1 <= args.laps <= 1000:
         raise ConfigError("--laps must be between 1 and 1000")
+    if args.timeout is not None and not args.timeout > 0:
+        raise ConfigError("--timeout must be a positive number of seconds")
     options = mesh_options(args)
     if args.calibrate:
         path = options.run_dir / "calibration.toml"

@@ -19,7 +19,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("course", choices=("boxes",), help="boxes: the seed's rectangle around the boxes")
     parser.add_argument("--laps", type=int, default=10, help="laps around the boxes (default 10, as the seed)")
     parser.add_argument("--run-dir", type=Path, default=Path("."), help="where summary.json is written")
-    parser.add_argument("--timeout", type=float, default=3600.0, help="wall seconds before giving up")
+    parser.add_argument("--timeout", type=float, default=None,
+                        help="wall seconds for the goals before giving up (default: from the laps and the sim's "
+                             "pace, e.g. 400 s for 10 laps as fast as possible, 1520 s for 10 laps in real time)")
     parser.add_argument("--ready-timeout", type=float, default=60.0,
                         help="wall seconds to wait for the services to answer")
 
@@ -27,6 +29,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if not 1 <= args.laps <= 1000:
         raise ConfigError("--laps must be between 1 and 1000")
+    if args.timeout is not None and not args.timeout > 0:
+        raise ConfigError("--timeout must be a positive number of seconds")
     with ServiceContext(args, "mission") as ctx:
         try:
             summary = BoxesMission(ctx.bus, ctx.keys).run(

@@ -171,6 +171,18 @@ class ResetRequest(Message):
     after_stamp_ns: StampNs | None = None
 
 
+WORLD_LIMIT_M = 50.0  # |x|, |y| of a pose the robot or its odometry may be reset to
+
+
+def reset_pose_problem(request: ResetRequest) -> str | None:
+    """What is wrong with a reset pose (not finite, off the floor), or None."""
+    if not all(math.isfinite(value) for value in (request.x, request.y, request.theta)):
+        return f"reset pose must be finite, got ({request.x}, {request.y}, {request.theta})"
+    if max(abs(request.x), abs(request.y)) > WORLD_LIMIT_M:
+        return f"reset pose ({request.x:g}, {request.y:g}) is off the floor (|x|, |y| <= {WORLD_LIMIT_M:g} m)"
+    return None
+
+
 class ResetReply(Message):
     stamp_ns: StampNs
     x: float
@@ -246,6 +258,7 @@ class ControllerStatus(Message):
     left: float  # the wheel command sent this tick, rad/s
     right: float
     instance: int = 0  # as in GoalsReply
+    aborted: str = ""  # why the goals were dropped (e.g. a goal that made no progress against a box), else ""
 
 
 # --- lockstep --------------------------------------------------------------------------

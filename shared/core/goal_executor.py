@@ -138,6 +138,30 @@ class GoalExecutor:
     def current(self) -> str:
         return "idle" if self._active is None else self._active.action.describe()
 
+    @property
+    def current_goal(self) -> tuple[int, str] | None:
+        """(index, label) of the goal being executed, None when idle."""
+        return None if self._active is None else (self._active.goal_index, self._active.action.label)
+
+    def remaining(self, pose: Pose) -> float | None:
+        """Closed loop: how far the current goal still has to go from `pose`: the distance
+        to its target plus the heading error as wheel travel (m); None when idle or in open
+        loop (timed actions always end)."""
+        if self.mode != CLOSED_LOOP or self._active is None:
+            return None
+        x, y, theta = pose
+        tx, ty, ttheta = self._active.target
+        return math.hypot(tx - x, ty - y) + abs(wrap_angle(ttheta - theta)) * self.geometry.separation / 2.0
+
+    def abort(self) -> int:
+        """Drop the current goal and every queued one; how many goals were dropped."""
+        dropped = len({queued.index for queued in self._goals}) + (self._active is not None or bool(self._actions))
+        self._goals.clear()
+        self._actions.clear()
+        self._active = None
+        self._target = None
+        return dropped
+
     # -- the tick ----------------------------------------------------------------------
 
     def step(self, stamp_ns: int, pose: Pose | None = None) -> tuple[float, float, list[Finished]]:

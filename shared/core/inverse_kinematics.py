@@ -29,6 +29,7 @@ MIN_DISTANCE = 1e-4  # m: below this a drive is skipped
 MIN_ANGLE = 1e-4  # rad: below this a rotation is skipped
 MAX_GOAL_DISTANCE = 100.0  # m, per coordinate
 MAX_GOAL_ANGLE = 4 * math.pi  # rad
+MAX_LABEL_CHARS = 200
 
 
 class Goal(Protocol):
@@ -77,6 +78,8 @@ def validate_goal(goal: Goal, index: int) -> None:
             raise GoalError(f"goal {index}: |{name}| = {abs(values[name]):g} m exceeds {MAX_GOAL_DISTANCE:g} m")
     if abs(goal.theta) > MAX_GOAL_ANGLE:
         raise GoalError(f"goal {index}: |theta| = {abs(goal.theta):g} rad exceeds {MAX_GOAL_ANGLE:g} rad")
+    if len(goal.label) > MAX_LABEL_CHARS:
+        raise GoalError(f"goal {index}: label of {len(goal.label)} characters; at most {MAX_LABEL_CHARS}")
 
 
 def goal_steps(goal: Goal) -> tuple[float, float, float]:

@@ -3,7 +3,8 @@
 Rules this layer enforces so that services do not have to remember them:
 - payloads are msgspec Structs encoded as msgpack, Zenoh encoding `application/msgpack`;
 - a payload that does not decode into the expected type is logged, counted per key and
-  skipped; it never raises into Zenoh and never stops a service;
+  skipped; it never raises into Zenoh and never stops a service; one larger than
+  MAX_PAYLOAD_BYTES is counted and dropped before it is copied or decoded;
 - publishers of data that must not be lost use congestion control BLOCK;
 - what a service lost for good (rows a restarted consumer could not catch up on) is
   counted as `missed` in its stats and logged, never silent;
@@ -35,6 +36,7 @@ MSGPACK = zenoh.Encoding("application/msgpack")
 log = logging.getLogger("wheelmesh.bus")
 
 M = TypeVar("M", bound=Message)
+MAX_PAYLOAD_BYTES = 4 * 1024 * 1024  # the largest batch (10,000 rows) is about 1.2 MB
 STOP_POLL_S = 0.05  # wall s between looks at the stop event while a wait is blocked
 _encoder = msgspec.msgpack.Encoder()
 
@@ -171,7 +173,7 @@ class Bus:
         decoder = msgspec.msgpack.Decoder(message_type)
 
         def on_sample(sample: zenoh.Sample) -> None:
-            if sample.kind != zenoh.SampleKind.PUT:
+            if sample.kind != zenoh.SampleKind.PUT or self._oversized(sample):
                 return
             sample_key = str(sample.key_expr)
             message = self.decode(RawSample(sample_key, sample.payload.to_bytes()), decoder)
@@ -185,7 +187,7 @@ class Bus:
         decodes it on its own thread with `decode`, which counts it."""
 
         def on_sample(sample: zenoh.Sample) -> None:
-            if sample.kind == zenoh.SampleKind.PUT:
+            if sample.kind == zenoh.SampleKind.PUT and not self._oversized(sample):
                 inbox.put(RawSample(str(sample.key_expr), sample.payload.to_bytes()))
 
         self._declared.append(self.session.declare_subscriber(key, on_sample))
@@ -196,6 +198,13 @@ class Bus:
             self.missed[what] += count
             total = self.missed[what]
         log.warning("%d lost for good on %s (%d so far)", count, what, total)
+
+    def _oversized(self, sample: zenoh.Sample) -> bool:
+        size = len(sample.payload)
+        if size <= MAX_PAYLOAD_BYTES:
+            return False
+        self.count_malformed(f"{sample.key_expr} (oversized)", f"{size} bytes, at most {MAX_PAYLOAD_BYTES}: dropped")
+        return True
 
     def decode(self, sample: RawSample, decoder: msgspec.msgpack.Decoder | None) -> Any:
         """Count the sample as received and decode it (None: count only); a malformed
@@ -244,6 +253,8 @@ class Bus:
     def decode_request(self, query: zenoh.Query, request_type: type[M] | None) -> M | None:
         if request_type is None:
             return None
+        if query.payload is not None and len(query.payload) > MAX_PAYLOAD_BYTES:
+            raise BadRequest(f"request of {len(query.payload)} bytes; at most {MAX_PAYLOAD_BYTES}")
         payload = query.payload.to_bytes() if query.payload is not None else b""
         if not payload:
             try:

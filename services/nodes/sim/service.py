@@ -39,6 +39,7 @@ from shared.contract.messages import (
     SimInfo,
     StateBatch,
     WheelCommand,
+    reset_pose_problem,
 )
 from shared.contract.params import NOMINAL_RADIUS, NOMINAL_SEPARATION
 from shared.core.barrier import CommandSchedule, LockstepBarrier
@@ -49,6 +50,7 @@ from shared.mesh.batch_history import BatchHistory
 from shared.mesh.bus import BadRequest, Bus
 from shared.mesh.service import ConfigError, Node, ServiceContext, add_service_arguments
 
+COMMAND_STAMP_WINDOW_NS = 10_000_000_000  # a cmd/wheels stamp must be within 10 s of sim time
 REPEAT_TICK_AFTER_S = 1.0  # wall s a lockstep tick waits before it is published again
 DEFAULT_BATCH_TICKS = 30  # see the README's Performance section for the measurement
 
@@ -342,10 +344,16 @@ class Simulator(Node):
         if not (math.isfinite(command.left) and math.isfinite(command.right)):
             self.bus.count_malformed("cmd/wheels (non-finite)", f"rates ({command.left}, {command.right}) refused")
             return
-        # A late command for an older tick must not win; unstamped (0) ones always do.
-        if command.stamp_ns >= self.command_stamp_ns or command.stamp_ns == 0:
+        # Unstamped (0) means "now". A stamp far from the sim's time is no command for this
+        # run (a forged or stale one would otherwise pin the newest-stamp rule for ever).
+        stamp = command.stamp_ns or self.stamp_ns
+        if abs(stamp - self.stamp_ns) > COMMAND_STAMP_WINDOW_NS:
+            self.bus.count_malformed("cmd/wheels (stamp outside the window)",
+                                     f"stamped {stamp * 1e-9:.3f} s at sim time {self.stamp_ns * 1e-9:.3f} s: refused")
+            return
+        if stamp >= self.command_stamp_ns:  # a late command for an older tick must not win
             self.command = command
-            self.command_stamp_ns = max(self.command_stamp_ns, command.stamp_ns)
+            self.command_stamp_ns = stamp
             self.command_received_ns = self.stamp_ns
 
     def _on_horizon(self, key: str, horizon: Horizon) -> None:
@@ -461,8 +469,8 @@ class Simulator(Node):
         )
 
     def _reset(self, request: ResetRequest) -> ResetReply:
-        if not all(math.isfinite(value) for value in (request.x, request.y, request.theta)):
-            raise BadRequest(f"reset pose must be finite, got ({request.x}, {request.y}, {request.theta})")
+        if problem := reset_pose_problem(request):
+            raise BadRequest(problem)
         if request.fresh_physics:
             # A new PyBullet world: no solver warm start or contact cache carries over,
             # so what follows is the same whatever ran before (deterministic missions).
