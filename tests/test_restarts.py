@@ -4,18 +4,21 @@ what survives them")."""
 
 from __future__ import annotations
 
+import os
 import random
+import signal
 import time
 
 import pytest
 from recordings import stamps_of, verify
 
-from conftest import FaultedRun, LocalMesh, run_cli
+from conftest import FaultedRun, LocalMesh, run_cli, service_pid, wait_for
 
 pytestmark = pytest.mark.integration
 
 DRIVES = [f"lap 1 leg {leg}" for leg in range(1, 5)]
-CAUGHT_UP = "of wheelmesh/diffbot/sim/history"  # the recorder's log line after fetching the sim's rows
+STOP_S = 30.0  # wall s a consumer is stopped (SIGSTOP)
+CAUGHT_UP = "state and"  # the recorder's log line after fetching what it missed
 
 
 @pytest.fixture(scope="module")
@@ -157,3 +160,29 @@ def test_chaos_one_lap_with_every_consumer_killed_once(tmp_path, uninterrupted):
     print(f"chaos: killed {', '.join(f'{v} at {t:.0f} s' for v, t in zip(victims, times, strict=True))}; "
           f"closure {summary['closure']['true_distance_from_start_m']:.4f} m "
           f"(uninterrupted {reference['true_distance_from_start_m']:.4f} m)")
+
+
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")
+def test_a_consumer_stopped_for_30_s_neither_stops_the_sim_nor_loses_a_tick(tmp_path, uninterrupted):
+    run = FaultedRun(tmp_path)
+    pid = service_pid("recorder", run.endpoint)
+    caught_up = run.log_count("recorder", CAUGHT_UP)
+    wait_for(lambda: run.sim_time() > 30, timeout=60)
+    os.kill(pid, signal.SIGSTOP)
+    stopped_at, wall = run.sim_time(), time.monotonic()
+    try:
+        time.sleep(STOP_S)
+        ran = run.sim_time() - stopped_at
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    run.wait_log("recorder", CAUGHT_UP, caught_up, timeout=90)  # it noticed the gap and fetched it
+    status, err, summary, _markers = run.finish()
+    assert status == 0, err[-2000:]
+    assert ran > 60  # the sim went on (the mission's lap alone is 130 s of sim time)
+    assert summary["closure"] == uninterrupted["open-loop"]["closure"]
+    ticks = set()
+    for segment in sorted(run.run_dir.glob("mission*.rrd")):
+        ticks |= set(stamps_of(segment, "/world/trajectory/true"))
+    assert_every_tick(ticks)
+    print(f"recorder stopped {time.monotonic() - wall:.0f} s: the sim ran {ran:.0f} s of sim time meanwhile; "
+          f"the recording holds all {len(ticks)} ticks")

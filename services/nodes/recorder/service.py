@@ -42,6 +42,7 @@ from shared.contract.messages import (
     OdometryBatch,
     SimInfo,
     StateBatch,
+    rows_after,
 )
 from shared.core.figures import heading_error, position_error
 from shared.core.history import StampedHistory
@@ -49,6 +50,8 @@ from shared.mesh.batch_history import fetch_history
 from shared.mesh.bus import Bus, RawSample, RequestError
 from shared.mesh.service import Node, ServiceContext, add_service_arguments
 
+GAP_RETRY_S = 1.0  # wall s between attempts to fetch missed rows (our link may still be coming back)
+GAP_GIVE_UP_S = 60.0
 FLUSH_EVERY_S = 0.5  # wall time between batches sent to Rerun
 ERROR_HISTORY = 600  # poses kept per stream to pair truth and estimate by stamp
 
@@ -108,6 +111,18 @@ class _Columns:
         return stamps, values
 
 
+@dataclass(frozen=True)
+class _Gap:
+    """Rows missed: state after `after_state_ns` and before `before_ns`, odometry after
+    `after_odom_ns` (`first`: the recorder's first batch, nothing recorded before)."""
+
+    after_state_ns: int
+    after_odom_ns: int
+    before_ns: int
+    first: bool
+    since: float  # wall clock (time.monotonic()) it was noticed
+
+
 class Recorder(Node):
     POLL_S = 0.05  # wall s; the flush is checked at least this often
 
@@ -124,8 +139,12 @@ class Recorder(Node):
         self.markers: list[Marker] = []
         self.last_action = ""
         self.last_state_ns = -1  # the newest row of the sim's state recorded
-        self.state_started = False  # a state batch came (and what came before was fetched)
-        self.odometry_started = False  # the same for odom/batch
+        self.last_tick: int | None = None  # its tick (a gap after it is fetched from the sim's history)
+        self.last_odom_ns = -1  # the newest odometry row recorded
+        self.epoch: int | None = None  # the sim run recorded
+        self.gap: _Gap | None = None  # rows missed, being fetched
+        self.backlog: list[StateBatch | OdometryBatch] | None = None  # what arrived meanwhile, in order
+        self.next_gap_try = 0.0
         self.info: SimInfo | None = None
         self.next_flush = time.monotonic() + FLUSH_EVERY_S
 
@@ -161,6 +180,8 @@ class Recorder(Node):
     # -- the loop ----------------------------------------------------------------------------
 
     def after_event(self) -> None:
+        if self.gap is not None and time.monotonic() >= self.next_gap_try:
+            self._fill_gap()
         if self.info is None:
             self._log_world()
         if time.monotonic() >= self.next_flush:
@@ -203,30 +224,64 @@ class Recorder(Node):
         self._columns(f"world/robot/{role}").extend(stamps, x=x, y=y, theta=theta)
         self.paths[role].extend(zip(x, y, strict=True))
 
-    def _catch_up(self, key: str, batch_type: type, before_stamp_ns: int) -> list:
-        """The rows the publisher still has from before the first we got: a recorder
-        started (or restarted) late records the run from its start."""
-        try:
-            batches = fetch_history(self.bus, key, batch_type, -1, before_stamp_ns)
-        except RequestError as exc:
-            self.log.warning("no history before sim time %.3f s: %s", before_stamp_ns * 1e-9, exc)
-            return []
-        self.log.info("caught up on %d row(s) of %s before sim time %.3f s",
-                      sum(len(batch.stamp_ns) for batch in batches), key, before_stamp_ns * 1e-9)
-        return batches
-
     def _on_state(self, batch: StateBatch) -> None:
-        if not self.state_started:
-            self.state_started = True
-            for earlier in self._catch_up(self.keys.sim_history, StateBatch, batch.stamp_ns[0]):
-                self._record_state(earlier)
+        if batch.epoch != self.epoch:
+            if self.epoch is not None:  # a restarted sim: its time starts again at zero
+                self.log.warning("the simulator restarted (epoch %d): recording its rows from zero", batch.epoch)
+                self.last_state_ns, self.last_tick, self.last_odom_ns = -1, None, -1
+            self.epoch = batch.epoch
+        if self.backlog is not None:
+            self.backlog.append(batch)
+            return
+        fresh = [i for i, stamp in enumerate(batch.stamp_ns) if stamp > self.last_state_ns]
+        if not fresh:
+            return  # a tick published again
+        if self.last_tick is None or batch.tick[fresh[0]] > self.last_tick + 1:
+            # The first batch, or ticks missing (we were stopped, a link went down): what
+            # the sim and the odometry still have comes first; until it has come, newer
+            # batches wait in the backlog.
+            self.gap = _Gap(self.last_state_ns, self.last_odom_ns, batch.stamp_ns[fresh[0]],
+                            first=self.last_tick is None, since=time.monotonic())
+            self.backlog = [batch]
+            self._fill_gap()
+            return
         self._record_state(batch)
+
+    def _fill_gap(self) -> None:
+        gap = self.gap
+        try:
+            states = fetch_history(self.bus, self.keys.sim_history, StateBatch, gap.after_state_ns, gap.before_ns)
+            odometry = [] if gap.first else fetch_history(self.bus, self.keys.odom_history, OdometryBatch,
+                                                          gap.after_odom_ns)
+        except RequestError as exc:
+            if time.monotonic() - gap.since < GAP_GIVE_UP_S:
+                self.log.info("rows missed before sim time %.3f s not fetched yet (%s): trying again",
+                              gap.before_ns * 1e-9, exc)
+                self.next_gap_try = time.monotonic() + GAP_RETRY_S
+                return
+            self.log.warning("could not fetch the rows missed before sim time %.3f s: %s", gap.before_ns * 1e-9, exc)
+            states, odometry = [], []
+        for batch in states:
+            self._record_state(batch)
+        for batch in odometry:
+            self._record_odometry(batch)
+        self.log.info("caught up on %d state and %d odometry row(s) of %s before sim time %.3f s",
+                      sum(len(b.stamp_ns) for b in states), sum(len(b.stamp_ns) for b in odometry),
+                      self.keys.sim_history, gap.before_ns * 1e-9)
+        backlog, self.backlog, self.gap = self.backlog, None, None
+        first_tick = next(b for b in backlog if isinstance(b, StateBatch)).tick[0]
+        if self.last_tick is None or first_tick > self.last_tick + 1:
+            if not gap.first:
+                self.bus.count_missed("state rows (beyond the sim's history)", first_tick - self.last_tick - 1)
+            self.last_tick = first_tick - 1  # recorded as a hole (or the start), not looked for again
+        for batch in backlog:
+            (self._on_state if isinstance(batch, StateBatch) else self._on_odometry)(batch)
 
     def _record_state(self, batch: StateBatch) -> None:
         fresh = [i for i, stamp in enumerate(batch.stamp_ns) if stamp > self.last_state_ns]
         if not fresh:
-            return  # a tick published again
-        self.last_state_ns = batch.stamp_ns[-1]
+            return
+        self.last_state_ns, self.last_tick = batch.stamp_ns[-1], batch.tick[-1]
         first = fresh[0]  # rows are in time order: the fresh ones are the last
         stamps = batch.stamp_ns[first:]
         x, y, theta = batch.x[first:], batch.y[first:], batch.theta[first:]
@@ -241,13 +296,23 @@ class Recorder(Node):
                 stamps, scalars=getattr(batch, f"command_{side}")[first:])
 
     def _on_odometry(self, batch: OdometryBatch) -> None:
-        if not self.odometry_started:
-            self.odometry_started = True  # (a first batch at stamp 0 finds an empty history)
-            for earlier in self._catch_up(self.keys.odom_history, OdometryBatch, batch.stamp_ns[0]):
-                self._record_odometry(earlier)
+        if self.backlog is not None:
+            self.backlog.append(batch)
+            return
+        if self.last_odom_ns < 0 and batch.stamp_ns[0] > 0:  # the first: what the odometry has from before
+            try:
+                for earlier in fetch_history(self.bus, self.keys.odom_history, OdometryBatch, -1, batch.stamp_ns[0]):
+                    self._record_odometry(earlier)
+            except RequestError as exc:
+                self.log.warning("no odometry history before sim time %.3f s: %s", batch.stamp_ns[0] * 1e-9, exc)
         self._record_odometry(batch)
 
     def _record_odometry(self, batch: OdometryBatch) -> None:
+        if batch.stamp_ns and batch.stamp_ns[0] <= self.last_odom_ns:  # fetched already, or an older run's
+            batch = rows_after([batch], self.last_odom_ns, len(batch.stamp_ns))
+            if not batch.stamp_ns:
+                return
+        self.last_odom_ns = batch.stamp_ns[-1]
         self._poses("estimated", batch.stamp_ns, batch.x, batch.y, batch.theta)
         for stamp, x, y, theta in zip(batch.stamp_ns, batch.x, batch.y, batch.theta, strict=True):
             self.odom.add(stamp, (x, y, theta))
