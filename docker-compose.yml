@@ -7,6 +7,9 @@ x-service: &service
   build: .
   image: wheelmesh:latest
   init: true  # signals reach the Python process, so it shuts down cleanly
+  # A service that dies is started again, as `wheelmesh up` does (a clean exit is final);
+  # each restart continues where it can: see the README's "Faults and what survives them".
+  restart: on-failure:3
   volumes:
     - ./runs:/app/runs
   depends_on:
@@ -17,6 +20,7 @@ services:
     build: .
     image: wheelmesh:latest
     init: true
+    restart: on-failure:3
     command: ["router", "--listen", "tcp/0.0.0.0:7447"]
     ports:
       - "7447:7447"
@@ -28,7 +32,8 @@ services:
 
   odometry:
     <<: *service
-    command: ["odometry", "--zenoh-mode", "client", "--connect", "tcp/router:7447"]
+    command: ["odometry", "--zenoh-mode", "client", "--connect", "tcp/router:7447",
+              "--checkpoint", "runs/compose/odometry.checkpoint"]
 
   controller:
     <<: *service

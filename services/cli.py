@@ -54,7 +54,18 @@ def build_parser(command: str | None) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
+    # SIGTERM unwinds like Ctrl-C (finally blocks stop what a command started); services
+    # and supervisors replace both with a stop event of their own. Set first: a signal
+    # while the command's modules load (a service restarted and stopped at once) is a
+    # quiet exit too, not a traceback.
+    signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
+    try:
+        return _main(sys.argv[1:] if argv is None else argv)
+    except KeyboardInterrupt:
+        return 130
+
+
+def _main(argv: list[str]) -> int:
     command = next((arg for arg in argv if not arg.startswith("-")), None)
     parser = build_parser(command if command in COMMANDS else None)
     args = parser.parse_args(argv)
@@ -62,9 +73,6 @@ def main(argv: list[str] | None = None) -> int:
     # Zenoh's own log (Rust side): errors only unless RUST_LOG asks for more.
     zenoh.init_log_from_env_or("error")
     run = importlib.import_module(COMMANDS[args.command][0]).run
-    # SIGTERM unwinds like Ctrl-C (finally blocks stop what a command started); services
-    # and supervisors replace both with a stop event of their own.
-    signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
     try:
         return run(args)
     except (ConfigError, ParamsError, ZenohConfigError) as exc:
@@ -75,8 +83,6 @@ def main(argv: list[str] | None = None) -> int:
     except Interrupted as exc:  # asked to stop before it was up: a clean stop
         logging.getLogger(f"wheelmesh.{args.command}").info("%s", exc)
         return 0
-    except KeyboardInterrupt:
-        return 130
 
 
 def _raise_keyboard_interrupt(_signum: int, _frame: object) -> None:

@@ -185,14 +185,14 @@ class FaultedRun:
         status = self.tap.status
         return status.stamp_ns * 1e-9 if status is not None and status.goals_total > 0 else 0.0
 
-    def kill_at(self, sim_s: float, command: str) -> float:
-        """SIGKILL `command` once the mission's sim time passes `sim_s`; the sim time it
-        happened at."""
+    def kill_at(self, sim_s: float, command: str, sig: int = signal.SIGKILL) -> float:
+        """Send `sig` to `command` once the mission's sim time passes `sim_s`; the sim
+        time it happened at."""
         wait_for(lambda: self.sim_time() >= sim_s or self.mission.poll() is not None, timeout=120,
                  what=f"sim time {sim_s} s")
         pid = service_pid(command, self.endpoint)
         assert pid is not None, f"no {command} process"
-        os.kill(pid, signal.SIGKILL)
+        os.kill(pid, sig)
         return self.sim_time()
 
     def wait_answering(self, service: str) -> None:

@@ -186,3 +186,23 @@ def test_a_consumer_stopped_for_30_s_neither_stops_the_sim_nor_loses_a_tick(tmp_
     assert_every_tick(ticks)
     print(f"recorder stopped {time.monotonic() - wall:.0f} s: the sim ran {ran:.0f} s of sim time meanwhile; "
           f"the recording holds all {len(ticks)} ticks")
+
+
+def test_a_participant_that_stops_answering_is_dropped_from_the_barrier_not_fatal(tmp_path, uninterrupted):
+    """A controller frozen (SIGSTOP) for longer than Zenoh's link lease (3 s) but within the
+    lockstep timeout: its token goes, the sim holds time instead of failing, and when it
+    wakes it rejoins with its goals."""
+    run = FaultedRun(tmp_path, "--mode", "closed-loop")
+    run.kill_at(60.0, "controller", signal.SIGSTOP)
+    try:
+        time.sleep(6.0)
+    finally:
+        os.kill(service_pid("controller", run.endpoint), signal.SIGCONT)
+    status, err, summary, markers = run.finish()
+    assert status == 0, err[-2000:]
+    sim_log = (run.run_dir / "sim.log").read_text()
+    assert "lockstep participant left: controller" in sim_log and "did not answer" not in sim_log
+    assert "the same controller is back" in err
+    assert drive_labels(markers) == DRIVES
+    reference = uninterrupted["closed-loop"]["closure"]
+    assert abs(summary["closure"]["true_distance_from_start_m"] - reference["true_distance_from_start_m"]) < 0.01

@@ -58,6 +58,9 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, *, mode_flag: bool = Tr
     )
 
 
+LINK_LEASE_MS = 3000
+
+
 def build_config(
     *,
     mode: str | None = None,
@@ -90,6 +93,11 @@ def build_config(
         # A client cannot open without its router: give one started alongside (docker
         # compose) time to come up instead of failing at once.
         _insert(config, "connect/timeout_ms", CLIENT_CONNECT_TIMEOUT_MS)
+    if not config_file:
+        # A link whose other end stops answering (a host gone, a process stopped) closes
+        # after this, well inside the sim's lockstep timeout: a vanished participant's
+        # token goes and the barrier drops it instead of failing (Zenoh's default: 10 s).
+        _insert(config, "transport/link/tx/lease", LINK_LEASE_MS)
     _insert(config, "connect/endpoints", connect)
     _insert(config, "listen/endpoints", listen)
     if not config_file or multicast_scouting:
