@@ -83,7 +83,8 @@ def test_a_sim_waiting_in_lockstep_and_an_idle_participant_stop_at_once(mesh: Lo
     assert status == 0 and elapsed < PROMPT_S
 
 
-def test_a_controller_waiting_for_a_reply_stops_at_once(mesh: LocalMesh):
+def test_a_controller_with_a_mark_request_unanswered_stops_at_once(mesh: LocalMesh):
+    """(Mark requests do not block the controller's loop: it sends them and goes on.)"""
     mesh.start_sim()
     controller = mesh.start("controller")
     mesh.wait_until_answering("controller")
@@ -93,7 +94,6 @@ def test_a_controller_waiting_for_a_reply_stops_at_once(mesh: LocalMesh):
     wait_for(lambda: held, timeout=30, what="the controller's mark request")
     elapsed, status = stop_time(controller)
     assert status == 0 and elapsed < PROMPT_S
-    assert "stopped while waiting for a reply" in controller.output
 
 
 def test_a_mission_waiting_for_the_controller_stops_at_once(mesh: LocalMesh):
@@ -144,10 +144,27 @@ def test_a_wrong_sim_flag_fails_the_tool_within_seconds_naming_the_flag(tool, tm
         assert "sim" in logs and "did not stop within" not in result.stderr
 
 
+def test_up_starts_a_service_that_dies_again(tmp_path):
+    up = ServiceProcess("up", ["up", "--endpoint", f"tcp/127.0.0.1:{free_port()}", "--run-dir", str(tmp_path / "run"),
+                               "--no-record"], tmp_path / "up.log")
+    try:
+        wait_for(lambda: "running; run directory" in up.output, timeout=60, what="wheelmesh up")
+        odometry_pid = int(re.search(r"odometry pid (\d+)", up.output).group(1))
+        subprocess.run(["kill", "-9", str(odometry_pid)], check=True)
+        wait_for(lambda: "service odometry exited with status -9" in up.output, timeout=10, what="the restart")
+        assert "starting it again in 0.2 s (restart 1 of 3)" in up.output
+        wait_for(lambda: len(re.findall(r"session \w+ open", (tmp_path / "run" / "odometry.log").read_text())) == 2,
+                 timeout=30, what="the odometry's second start")
+        assert up.alive()
+    finally:
+        status = up.stop(signal.SIGINT)
+    assert status == 0
+
+
 def test_up_reports_a_service_that_dies_under_it_and_stops_the_rest(tmp_path):
     run_dir = tmp_path / "run"
     up = ServiceProcess("up", ["up", "--endpoint", f"tcp/127.0.0.1:{free_port()}", "--run-dir", str(run_dir),
-                               "--no-record"], tmp_path / "up.log")
+                               "--no-record", "--restarts", "0"], tmp_path / "up.log")
     try:
         wait_for(lambda: "running; run directory" in up.output, timeout=60, what="wheelmesh up")
         odometry_pid = int(re.search(r"odometry pid (\d+)", up.output).group(1))
