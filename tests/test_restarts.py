@@ -117,7 +117,8 @@ def test_a_restarted_sim_stops_the_mission_with_one_line(tmp_path):
     status, err, _summary, _markers = run.finish()
     assert status == 1
     assert [line for line in err.splitlines() if "error" in line] == [
-        next(line for line in err.splitlines() if line.startswith("wheelmesh mission: error: the simulator went away"))]
+        next(line for line in err.splitlines() if line.startswith("wheelmesh mission: error: the simulator went away")
+             and line.endswith("another run of it started (its world and time are new): run the mission again"))]
     assert "Traceback" not in err
 
 

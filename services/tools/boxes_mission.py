@@ -51,6 +51,7 @@ SLOWEST_FAST_FACTOR = 5.0  # the slowest real-time factor "as fast as possible" 
 START_UP_S = 120.0
 MARK_REPLY_TIMEOUT_S = 15.0  # wall s: the marker recorder waits up to 10 s for the poses of a stamp
 MARKERS_TIMEOUT_S = 30.0  # wall s the mission waits for the marker of every drive
+SIM_BACK_TIMEOUT_S = 30.0  # wall s the mission waits for a simulator whose token went (a link down)
 START_LABEL, END_LABEL = "mission start", "mission end"
 SEED_TABLE3 = {"true": Pose2D(x=-0.44, y=-0.29, theta=-0.31), "odom": Pose2D(x=-3.22, y=0.33, theta=1.43)}
 
@@ -71,6 +72,7 @@ class BoxesMission:
         self.handed: _Handed | None = None  # the goals the controller has now
         self.finished: dict[str, int] = {}  # goal label -> the stamp its controller counted it done
         self.sims: set[str] = set()  # the simulators' tokens now
+        self.sim_gone: tuple[str, float, int] | None = None  # (its token, wall time, sim stamp) when it went
         self.sim_lost: str | None = None  # why the mission cannot go on
         bus.subscribe_to(keys.controller_status, ControllerStatus, self.inbox)
         bus.watch_tokens(keys.lockstep_participant("controller"), lambda _key, alive: self.inbox.put(alive))
@@ -111,24 +113,38 @@ class BoxesMission:
         self.handed = _Handed(reply.instance, [goal.label for goal in goals], reply.goals_total - len(goals))
 
     def _on_sim(self, event: _SimPresence) -> None:
-        """A simulator that goes away (or restarts: a new epoch, time and world from zero)
+        """A simulator whose token goes may come back (a link that was down: the same
+        epoch); one that restarted (a new epoch: time and world from zero) or stays away
         takes the mission's world with it: nothing to resume."""
-        if event.alive:
-            self.sims.add(event.key)
+        if not event.alive:
+            self.sims.discard(event.key)
+            if self.status is not None and self.sim_gone is None:
+                self.sim_gone = (event.key, time.monotonic(), self.status.stamp_ns)
             return
-        self.sims.discard(event.key)
-        if self.status is not None:
-            at = f" at sim time {self.status.stamp_ns * 1e-9:.1f} s"
-            self.sim_lost = (f"the simulator went away{at} (its world and time are gone with it, also if it is "
-                             "restarted): run the mission again")
+        self.sims.add(event.key)
+        if self.sim_gone is None:
+            return
+        key, _since, stamp_ns = self.sim_gone
+        self.sim_gone = None
+        if event.key != key:
+            self.sim_lost = (f"the simulator went away at sim time {stamp_ns * 1e-9:.1f} s and another run of it "
+                             "started (its world and time are new): run the mission again")
+
+    def _check_sim(self) -> None:
+        if self.sim_lost is None and self.sim_gone is not None:
+            _key, since, stamp_ns = self.sim_gone
+            if time.monotonic() - since > SIM_BACK_TIMEOUT_S:
+                self.sim_lost = (f"the simulator went away at sim time {stamp_ns * 1e-9:.1f} s and did not come "
+                                 f"back within {SIM_BACK_TIMEOUT_S:g} s: run the mission again")
+        if self.sim_lost is not None:
+            raise RuntimeError(self.sim_lost)
 
     def _wait(self, condition, what: str, timeout: float, *, controller_needed: bool = False) -> None:
         deadline = time.monotonic() + timeout
         while not condition():
             if self.bus.stop.is_set():
                 raise Interrupted(f"mission: stopped while waiting for {what}")
-            if self.sim_lost is not None:
-                raise RuntimeError(self.sim_lost)
+            self._check_sim()
             if controller_needed and self.controller_lost:
                 raise ControllerLost()
             if time.monotonic() > deadline:
