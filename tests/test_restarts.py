@@ -12,6 +12,8 @@ import time
 import pytest
 from recordings import stamps_of, verify
 
+from shared.contract.messages import ServiceStats
+
 from conftest import FaultedRun, LocalMesh, run_cli, service_pid, wait_for
 
 pytestmark = pytest.mark.integration
@@ -164,7 +166,7 @@ def test_chaos_one_lap_with_every_consumer_killed_once(tmp_path, uninterrupted):
 
 
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")
-def test_a_consumer_stopped_for_30_s_neither_stops_the_sim_nor_loses_a_tick(tmp_path, uninterrupted):
+def test_a_consumer_stopped_for_30_s_neither_stops_the_sim_nor_misses_a_tick_unreported(tmp_path, uninterrupted):
     run = FaultedRun(tmp_path)
     pid = service_pid("recorder", run.endpoint)
     caught_up = run.log_count("recorder", CAUGHT_UP)
@@ -177,16 +179,19 @@ def test_a_consumer_stopped_for_30_s_neither_stops_the_sim_nor_loses_a_tick(tmp_
     finally:
         os.kill(pid, signal.SIGCONT)
     run.wait_log("recorder", CAUGHT_UP, caught_up, timeout=90)  # it noticed the gap and fetched it
+    missed = run.tap.bus.request(run.tap.keys.stats("recorder"), None, ServiceStats).missed
     status, err, summary, _markers = run.finish()
     assert status == 0, err[-2000:]
     assert ran > 60  # the sim went on (the mission's lap alone is 130 s of sim time)
     assert summary["closure"] == uninterrupted["open-loop"]["closure"]
-    ticks = set()
-    for segment in sorted(run.run_dir.glob("mission*.rrd")):
-        ticks |= set(stamps_of(segment, "/world/trajectory/true"))
-    assert_every_tick(ticks)
+    ticks = {round(stamp * 60e-9) for segment in sorted(run.run_dir.glob("mission*.rrd"))
+             for stamp in stamps_of(segment, "/world/trajectory/true")}
+    missing = set(range(max(ticks) + 1)) - ticks
+    # Every tick is recorded, or counted as missed: the sim keeps 600 s of sim time, and it
+    # can run further than that in 30 s once the mission is over (the controller idles).
+    assert len(missing) == missed.get("state rows (beyond the sim's history)", 0)
     print(f"recorder stopped {time.monotonic() - wall:.0f} s: the sim ran {ran:.0f} s of sim time meanwhile; "
-          f"the recording holds all {len(ticks)} ticks")
+          f"the recording holds {len(ticks)} ticks, {len(missing)} beyond the sim's history counted as missed")
 
 
 def test_a_participant_that_stops_answering_is_dropped_from_the_barrier_not_fatal(tmp_path, uninterrupted):

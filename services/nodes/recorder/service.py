@@ -113,13 +113,14 @@ class _Columns:
 
 @dataclass(frozen=True)
 class _Gap:
-    """Rows missed: state after `after_state_ns` and before `before_ns`, odometry after
-    `after_odom_ns` (`first`: the recorder's first batch, nothing recorded before)."""
+    """Rows missed: state after `after_state_ns` (tick `after_tick`; None: the recorder's
+    first batch, nothing recorded before) and before `before_ns`, odometry after
+    `after_odom_ns`."""
 
     after_state_ns: int
+    after_tick: int | None
     after_odom_ns: int
     before_ns: int
-    first: bool
     since: float  # wall clock (time.monotonic()) it was noticed
 
 
@@ -240,8 +241,8 @@ class Recorder(Node):
             # The first batch, or ticks missing (we were stopped, a link went down): what
             # the sim and the odometry still have comes first; until it has come, newer
             # batches wait in the backlog.
-            self.gap = _Gap(self.last_state_ns, self.last_odom_ns, batch.stamp_ns[fresh[0]],
-                            first=self.last_tick is None, since=time.monotonic())
+            self.gap = _Gap(self.last_state_ns, self.last_tick, self.last_odom_ns, batch.stamp_ns[fresh[0]],
+                            since=time.monotonic())
             self.backlog = [batch]
             self._fill_gap()
             return
@@ -251,7 +252,7 @@ class Recorder(Node):
         gap = self.gap
         try:
             states = fetch_history(self.bus, self.keys.sim_history, StateBatch, gap.after_state_ns, gap.before_ns)
-            odometry = [] if gap.first else fetch_history(self.bus, self.keys.odom_history, OdometryBatch,
+            odometry = [] if gap.after_tick is None else fetch_history(self.bus, self.keys.odom_history, OdometryBatch,
                                                           gap.after_odom_ns)
         except RequestError as exc:
             if time.monotonic() - gap.since < GAP_GIVE_UP_S:
@@ -261,6 +262,9 @@ class Recorder(Node):
                 return
             self.log.warning("could not fetch the rows missed before sim time %.3f s: %s", gap.before_ns * 1e-9, exc)
             states, odometry = [], []
+        if states and gap.after_tick is not None and states[0].tick[0] > gap.after_tick + 1:
+            # The oldest row the sim still has is later than the gap's start.
+            self.bus.count_missed("state rows (beyond the sim's history)", states[0].tick[0] - gap.after_tick - 1)
         for batch in states:
             self._record_state(batch)
         for batch in odometry:
@@ -271,7 +275,7 @@ class Recorder(Node):
         backlog, self.backlog, self.gap = self.backlog, None, None
         first_tick = next(b for b in backlog if isinstance(b, StateBatch)).tick[0]
         if self.last_tick is None or first_tick > self.last_tick + 1:
-            if not gap.first:
+            if gap.after_tick is not None:
                 self.bus.count_missed("state rows (beyond the sim's history)", first_tick - self.last_tick - 1)
             self.last_tick = first_tick - 1  # recorded as a hole (or the start), not looked for again
         for batch in backlog:
