@@ -22,3 +22,13 @@ def stamps_of(path: Path, entity: str) -> list[int]:
         if chunk.entity_path == entity and not chunk.is_static:
             stamps += chunk.to_record_batch().column("sim_time").cast(pyarrow.int64()).to_pylist()
     return stamps
+
+
+def last_text(path: Path, entity: str) -> str | None:
+    """The text of the last TextDocument logged at `entity`."""
+    text = None
+    for chunk in rc.RrdReader(path).stream():
+        if chunk.entity_path == entity:
+            column = chunk.to_record_batch().column("TextDocument:text").to_pylist()
+            text = column[-1][0] if column and column[-1] else text
+    return text

@@ -14,7 +14,7 @@ from pathlib import Path
 import pyarrow
 import pytest
 import rerun.chunk as rc
-from recordings import stamps_of, verify
+from recordings import last_text, stamps_of, verify
 
 from shared.contract.messages import (
     GroundTruth,
@@ -86,9 +86,11 @@ def test_recording_holds_every_sample_and_the_last_pose_and_verifies(mesh: Local
     assert recorder.stop(signal.SIGTERM) == 0
     assert verify(rrd).returncode == 0
     rows = rows_per_entity(rrd)
-    for entity in ("/world/boxes", "/world/course", "/world/ground", "/world/markers",
+    for entity in ("/world/boxes", "/world/course", "/world/ground", "/world/markers", "/description",
                    "/plots/error/position_m", "/plots/wheels/left/commanded", "/plots/wheels/left/measured"):
         assert rows[entity] > 0, entity
+    description = last_text(rrd, "/description")
+    assert "world **boxes**" in description and "from the truth" in description, description
     # One trajectory sample per row of the batches, at exactly the instants the test saw.
     timed = rows_per_entity(rrd, temporal=True)
     assert timed["/world/trajectory/estimated"] == timed["/world/robot/estimated"] == len(odoms) > 300

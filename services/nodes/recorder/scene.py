@@ -1,5 +1,6 @@
-"""What the recording looks like: colours, the static world, the robots' bodies and the
-default blueprint (one top-down 3D view beside three time-series views)."""
+"""What the recording looks like: colours, the static world, the robots' bodies, the
+series' names and units, and the default blueprint (the top-down 3D view and the run's
+description beside four time-series views spanning the whole run)."""
 
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ GROUND_COLOR = (225, 225, 220)
 BODY_SIZE = (0.30, 0.26, 0.08)  # m, drawn around base_link (display only)
 BODY_OFFSET = (-0.06, 0.0, 0.04)
 ROLES = {"true": TRUE_COLOR, "estimated": ESTIMATED_COLOR}
+ESTIMATE_LIFT = 0.03  # m the estimated body is drawn above the true one
 
 
 def blueprint() -> rrb.Blueprint:
@@ -29,13 +31,22 @@ def blueprint() -> rrb.Blueprint:
         eye_controls=rrb.EyeControls3D(position=(-1.45, 1.875, 9.0), look_target=(-1.45, 1.875, 0.0),
                                        eye_up=(0.0, 1.0, 0.0)),
     )
+    # The plots show the whole run (data and x axis), not the seconds around the cursor.
+    everything = dict(start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite())
+    whole_run = rrb.VisibleTimeRange(TIMELINE, **everything)
+    whole_axis = rrb.TimeAxis(view_range=rrb.TimeRange(**everything))
     return rrb.Blueprint(
         rrb.Horizontal(
-            top_down,
+            rrb.Vertical(top_down, rrb.TextDocumentView(name="this run", origin="description"), row_shares=[4, 1]),
             rrb.Vertical(
-                rrb.TimeSeriesView(name="odometry error", origin="plots/error"),
-                rrb.TimeSeriesView(name="wheel speeds", origin="plots/wheels"),
-                rrb.TimeSeriesView(name="controller", origin="plots/controller"),
+                rrb.TimeSeriesView(name="odometry position error (m)", origin="plots/error/position_m",
+                                   time_ranges=whole_run, axis_x=whole_axis),
+                rrb.TimeSeriesView(name="odometry heading error (rad)", origin="plots/error/heading_rad",
+                                   time_ranges=whole_run, axis_x=whole_axis),
+                rrb.TimeSeriesView(name="wheel speeds (rad/s)", origin="plots/wheels",
+                                   time_ranges=whole_run, axis_x=whole_axis),
+                rrb.TimeSeriesView(name="controller", origin="plots/controller",
+                                   time_ranges=whole_run, axis_x=whole_axis),
             ),
             column_shares=[3, 2],
         ),
@@ -43,13 +54,36 @@ def blueprint() -> rrb.Blueprint:
     )
 
 
+# Each series' name (with its unit) and colour, logged once.
+SERIES = {
+    "plots/error/position_m": ("odometry - truth, position (m)", ESTIMATED_COLOR),
+    "plots/error/heading_rad": ("odometry - truth, heading (rad)", ESTIMATED_COLOR),
+    "plots/wheels/left/measured": ("left measured (rad/s)", (30, 110, 200)),
+    "plots/wheels/left/commanded": ("left commanded (rad/s)", (130, 180, 240)),
+    "plots/wheels/right/measured": ("right measured (rad/s)", (200, 60, 60)),
+    "plots/wheels/right/commanded": ("right commanded (rad/s)", (240, 150, 150)),
+    "plots/controller/queue_length": ("actions queued", (120, 120, 120)),
+    "plots/controller/goals_done": ("goals done", TRUE_COLOR),
+}
+
+
+def log_series_styles(rec: rr.RecordingStream) -> None:
+    for entity, (name, color) in SERIES.items():
+        rec.log(entity, rr.SeriesLines(names=[name], colors=[color]), static=True)
+
+
 def log_robots(rec: rr.RecordingStream) -> None:
     """The true and the estimated robot's bodies, static: their poses move them."""
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     half = [s / 2 for s in BODY_SIZE]
     for role, color in ROLES.items():
-        rec.log(f"world/robot/{role}/body", rr.Boxes3D(centers=[BODY_OFFSET], half_sizes=[half],
-                colors=[color], fill_mode="solid"), static=True)
+        # The estimate as a wireframe a little above the truth: both stay visible where
+        # they overlap (millimetres apart for most of a run).
+        estimate = role == "estimated"
+        center = (BODY_OFFSET[0], BODY_OFFSET[1], BODY_OFFSET[2] + (ESTIMATE_LIFT if estimate else 0.0))
+        rec.log(f"world/robot/{role}/body", rr.Boxes3D(
+            centers=[center], half_sizes=[half], colors=[color],
+            fill_mode="majorwireframe" if estimate else "solid"), static=True)
         rec.log(f"world/robot/{role}/heading", rr.Arrows3D(origins=[(0, 0, 0.09)], vectors=[(0.25, 0, 0)],
                 colors=[color]), static=True)
         # The trajectories' style, once: their strips arrive as columns without it.

@@ -20,6 +20,7 @@ beside the recording for people without the viewer (picture.py).
 from __future__ import annotations
 
 import argparse
+import math
 import threading
 import time
 import uuid
@@ -33,7 +34,15 @@ import numpy as np
 import rerun as rr
 
 from services.nodes.recorder.picture import draw_trajectories
-from services.nodes.recorder.scene import MARKER_COLOR, TIMELINE, TRUE_COLOR, blueprint, log_robots, log_world
+from services.nodes.recorder.scene import (
+    MARKER_COLOR,
+    TIMELINE,
+    TRUE_COLOR,
+    blueprint,
+    log_robots,
+    log_series_styles,
+    log_world,
+)
 from shared.contract.keys import Keys
 from shared.contract.messages import (
     ControllerStatus,
@@ -143,6 +152,7 @@ class Recorder(Node):
         self.last_tick: int | None = None  # its tick (a gap after it is fetched from the sim's history)
         self.last_odom_ns = -1  # the newest odometry row recorded
         self.epoch: int | None = None  # the sim run recorded
+        self.last_error: tuple[int, float, float] | None = None  # (stamp, m, rad) of odometry against truth
         self.gap: _Gap | None = None  # rows missed, being fetched
         self.backlog: list[StateBatch | OdometryBatch] | None = None  # what arrived meanwhile, in order
         self.next_gap_try = 0.0
@@ -172,7 +182,9 @@ class Recorder(Node):
         if viewer_url is not None:
             sinks.append(rr.GrpcSink(viewer_url) if viewer_url else rr.GrpcSink())
         self.rec.set_sinks(*sinks, default_blueprint=blueprint())
+        self.rec.send_recording_name(f"wheelmesh {keys.robot} {time.strftime('%Y-%m-%d %H:%M:%S')}")
         log_robots(self.rec)
+        log_series_styles(self.rec)
         self.on(RawSample, self._on_sample)
         bus.subscribe_raw(keys.everything, self.inbox)
         self.serve_stats()
@@ -193,6 +205,7 @@ class Recorder(Node):
     def on_stop(self) -> None:
         self.handle_pending()
         self._flush()
+        self._describe()
         self.rec.flush()
         self.rec.disconnect()  # closes the file sink: writes the footer
         self.log.info("received per key: %s", dict(sorted(self.bus.received.items())))
@@ -212,6 +225,26 @@ class Recorder(Node):
         except RequestError:
             return
         log_world(self.rec, self.info)
+        self._describe()
+
+    def _describe(self) -> None:
+        """The run in words, beside the views (a static document, replaced as it grows)."""
+        info = self.info
+        lines = [f"# wheelmesh: robot `{self.keys.robot}`", ""]
+        if info is not None:
+            lines.append(f"- world **{info.world}**, {info.pacing}, physics {info.physics_hz:g} Hz, "
+                         f"state {info.control_hz:g} Hz")
+        if self.mode:
+            lines.append(f"- controller **{self.mode}**")
+        if self.last_tick is not None:
+            lines.append(f"- recorded up to sim time {self.last_state_ns * 1e-9:.1f} s (tick {self.last_tick}); "
+                         f"{len([m for m in self.markers if m.label.startswith('lap')])} drive markers")
+        if self.last_error is not None:
+            stamp, position, heading = self.last_error
+            lines.append(f"- odometry at {stamp * 1e-9:.1f} s: {position:.4f} m and {math.degrees(heading):.2f} deg "
+                         "from the truth")
+        lines += ["", "Truth green, odometry orange (the wireframe body above the true one); red: markers."]
+        self.rec.log("description", rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN), static=True)
 
     # -- per message: buffer rows ---------------------------------------------------------
 
@@ -327,8 +360,9 @@ class Recorder(Node):
         if stamp_ns not in self.truth or stamp_ns not in self.odom:
             return
         truth, odom = self.truth[stamp_ns], self.odom[stamp_ns]
-        self._scalar("plots/error/position_m", stamp_ns, position_error(odom, truth))
-        self._scalar("plots/error/heading_rad", stamp_ns, heading_error(odom, truth))
+        self.last_error = (stamp_ns, position_error(odom, truth), heading_error(odom, truth))
+        self._scalar("plots/error/position_m", stamp_ns, self.last_error[1])
+        self._scalar("plots/error/heading_rad", stamp_ns, self.last_error[2])
 
     def _scalar(self, entity: str, stamp_ns: int, value: float) -> None:
         self._columns(entity).add(stamp_ns, scalars=value)
