@@ -50,6 +50,9 @@ def blueprint() -> rrb.Blueprint:
             ),
             column_shares=[3, 2],
         ),
+        # Open at the newest data (the end of a finished run: the whole course drawn),
+        # on the sim's timeline.
+        rrb.TimePanel(timeline=TIMELINE, play_state="following", state="collapsed"),
         collapse_panels=True,
     )
 
