@@ -16,6 +16,7 @@ odometry frame (the chain of goals from the start), so the course is the same.
 
 from __future__ import annotations
 
+import argparse
 import math
 import queue
 import sys
@@ -42,6 +43,7 @@ from shared.contract.summary import Instant, MissionSummary, summarise
 from shared.core.inverse_kinematics import MIN_DISTANCE, compose, goal_steps, relative_goal
 from shared.mesh.bus import Bus
 from shared.mesh.lockstep import LockstepHold
+from shared.mesh.service import ConfigError
 from shared.mesh.session import Interrupted
 
 SETTLE_S = 0.5  # sim s after the last goal before the final pose is taken
@@ -54,6 +56,21 @@ MARKERS_TIMEOUT_S = 30.0  # wall s the mission waits for the marker of every dri
 SIM_BACK_TIMEOUT_S = 30.0  # wall s the mission waits for a simulator whose token went (a link down)
 START_LABEL, END_LABEL = "mission start", "mission end"
 SEED_TABLE3 = {"true": Pose2D(x=-0.44, y=-0.29, theta=-0.31), "odom": Pose2D(x=-3.22, y=0.33, theta=1.43)}
+
+
+def add_mission_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of the laps, shared by `wheelmesh mission boxes` and `wheelmesh demo`."""
+    parser.add_argument("--laps", type=int, default=10, help="laps around the boxes (default 10, as the seed)")
+    parser.add_argument("--timeout", type=float, default=None,
+                        help="wall seconds for the goals before giving up (default: from the laps and the sim's "
+                             "pace, e.g. 400 s for 10 laps as fast as possible, 1520 s for 10 laps in real time)")
+
+
+def check_mission_arguments(args: argparse.Namespace) -> None:
+    if not 1 <= args.laps <= 1000:
+        raise ConfigError("--laps must be between 1 and 1000")
+    if args.timeout is not None and not args.timeout > 0:
+        raise ConfigError("--timeout must be a positive number of seconds")
 
 
 class BoxesMission:

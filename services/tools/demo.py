@@ -16,10 +16,9 @@ import threading
 
 import msgspec
 
-from services.tools.boxes_mission import BoxesMission, print_report
+from services.tools.boxes_mission import BoxesMission, add_mission_arguments, check_mission_arguments, print_report
 from services.tools.calibration import calibrate
 from shared.contract.summary import write_summary
-from shared.mesh.service import ConfigError
 from shared.mesh.session import Interrupted
 from shared.mesh.supervision import ServiceMesh, add_mesh_arguments, mesh_options
 
@@ -28,19 +27,13 @@ log = logging.getLogger("wheelmesh.demo")
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_mesh_arguments(parser, realtime_default=0.0)  # minutes, not the seed's 21
-    parser.add_argument("--laps", type=int, default=10, help="laps around the boxes (default 10)")
-    parser.add_argument("--timeout", type=float, default=None,
-                        help="wall seconds for the goals before giving up (default: from the laps and the sim's "
-                             "pace, e.g. 400 s for 10 laps as fast as possible, 1520 s for 10 laps in real time)")
+    add_mission_arguments(parser)
     parser.add_argument("--calibrate", action="store_true",
                         help="run `wheelmesh calibrate` on this robot first and use its calibration.toml")
 
 
 def run(args: argparse.Namespace) -> int:
-    if not 1 <= args.laps <= 1000:
-        raise ConfigError("--laps must be between 1 and 1000")
-    if args.timeout is not None and not args.timeout > 0:
-        raise ConfigError("--timeout must be a positive number of seconds")
+    check_mission_arguments(args)
     options = mesh_options(args)
     if args.calibrate:
         path = options.run_dir / "calibration.toml"

@@ -8,29 +8,23 @@ import argparse
 import sys
 from pathlib import Path
 
-from services.tools.boxes_mission import BoxesMission, print_report
+from services.tools.boxes_mission import BoxesMission, add_mission_arguments, check_mission_arguments, print_report
 from shared.contract.summary import write_summary
 from shared.mesh.bus import RequestError
-from shared.mesh.service import ConfigError, ServiceContext, add_service_arguments
+from shared.mesh.service import ServiceContext, add_service_arguments
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_service_arguments(parser)
     parser.add_argument("course", choices=("boxes",), help="boxes: the seed's rectangle around the boxes")
-    parser.add_argument("--laps", type=int, default=10, help="laps around the boxes (default 10, as the seed)")
+    add_mission_arguments(parser)
     parser.add_argument("--run-dir", type=Path, default=Path("."), help="where summary.json is written")
-    parser.add_argument("--timeout", type=float, default=None,
-                        help="wall seconds for the goals before giving up (default: from the laps and the sim's "
-                             "pace, e.g. 400 s for 10 laps as fast as possible, 1520 s for 10 laps in real time)")
     parser.add_argument("--ready-timeout", type=float, default=60.0,
                         help="wall seconds to wait for the services to answer")
 
 
 def run(args: argparse.Namespace) -> int:
-    if not 1 <= args.laps <= 1000:
-        raise ConfigError("--laps must be between 1 and 1000")
-    if args.timeout is not None and not args.timeout > 0:
-        raise ConfigError("--timeout must be a positive number of seconds")
+    check_mission_arguments(args)
     with ServiceContext(args, "mission") as ctx:
         try:
             summary = BoxesMission(ctx.bus, ctx.keys).run(
