@@ -14,9 +14,9 @@ when it stops) and a restarted odometry continues from it: when the first row it
 does not follow the checkpoint's (or any row does not follow the one before), it asks
 the sim for the rows in between (`sim/history`, shared/mesh/batch_history.py) and
 integrates them exactly as it would have; rows the sim no longer has are integrated as
-one arc and counted as missed. It keeps its own recent batches for `odom/history`. A new sim epoch (the sim
-restarted: stamps and encoders from zero) keeps the pose and takes the next row as the
-new encoder baseline.
+one arc and counted as missed. It keeps its own recent batches for `odom/history`. A
+new sim epoch (the sim restarted: stamps and encoders from zero) keeps the pose and takes
+the next row as the new encoder baseline.
 """
 
 from __future__ import annotations
@@ -141,10 +141,8 @@ class OdometryService(Node):
             return  # rows we have (published again), or from before a reset's stamp
         if self.last_tick is not None and batch.tick[fresh[0]] > self.last_tick + 1:
             self._catch_up(batch.stamp_ns[fresh[0]])
-        out = OdometryBatch(stamp_ns=[], x=[], y=[], theta=[], v=[], omega=[], distance=[])
-        self._integrate(batch, out)
-        if out.stamp_ns:
-            self.history.add(out, self.batch_pub.put(out))
+        out = self._integrate(batch)
+        if out is not None:
             self._publish_latest(out.stamp_ns[-1])
             if time.monotonic() >= self.checkpoint_due:
                 self._write_checkpoint()
@@ -158,15 +156,14 @@ class OdometryService(Node):
             self.log.warning("could not fetch the missing rows: %s", exc)
             missed = []
         for batch in missed:
-            out = OdometryBatch(stamp_ns=[], x=[], y=[], theta=[], v=[], omega=[], distance=[])
-            self._integrate(batch, out)
-            if out.stamp_ns:
-                self.history.add(out, self.batch_pub.put(out))
+            self._integrate(batch)
         self.log.info("caught up on %d row(s) before sim time %.3f s", sum(len(b.stamp_ns) for b in missed),
                       before_stamp_ns * 1e-9)
 
-    def _integrate(self, batch: StateBatch, out: OdometryBatch) -> None:
-        """Every row of `batch` newer than the newest integrated, into `out`."""
+    def _integrate(self, batch: StateBatch) -> OdometryBatch | None:
+        """Every row of `batch` newer than the newest integrated, published as one
+        `odom/batch` (and kept for `odom/history`); None if no row was new."""
+        out = OdometryBatch(stamp_ns=[], x=[], y=[], theta=[], v=[], omega=[], distance=[])
         o = self.odometry
         for i, stamp in enumerate(batch.stamp_ns):
             if stamp <= self.last_stamp_ns:
@@ -183,6 +180,10 @@ class OdometryService(Node):
             for column, value in ((out.stamp_ns, stamp), (out.x, o.x), (out.y, o.y), (out.theta, o.heading),
                                   (out.v, o.v), (out.omega, o.omega), (out.distance, o.distance)):
                 column.append(value)
+        if not out.stamp_ns:
+            return None
+        self.history.add(out, self.batch_pub.put(out))
+        return out
 
     def _new_epoch(self, epoch: int) -> None:
         if self.epoch is not None:
