@@ -11,6 +11,7 @@ import sys
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from services.tools.calibration import Calibration, odometry_error
 from shared.contract.messages import Goal, ResetReply, ResetRequest, SimInfo
@@ -195,3 +196,8 @@ def test_a_robot_two_percent_off_nominal_calibrates_on_the_open_floor_with_no_co
     print(f"held-out end error: nominal {nominal_error} m, least squares {least_squares_error} m")
     assert least_squares_error * 10 < nominal_error
     assert params.radius_left == pytest.approx(0.049, rel=2e-3) and params.separation == pytest.approx(0.3264, rel=2e-3)
+    # The pictures beside the parameters: Tables 1 and 2, residuals, UMBmark before and after.
+    picture = Image.open(tmp_path / "calibration.png")
+    assert picture.size == (1500, 900)
+    colors = {color for _count, color in picture.convert("RGB").getcolors(maxcolors=1 << 20)}
+    assert {(31, 119, 180), (214, 39, 40)} <= colors  # the clockwise (blue) and counter-clockwise (red) squares

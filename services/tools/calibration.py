@@ -12,7 +12,8 @@ and ground truth. Then:
    after its correction;
 4. a report: each method's parameters and the odometry error it gives on a held-out
    path none was fitted on (one lap of the seed's rectangle);
-and writes `calibration.toml` (least squares geometry, gains measured with it).
+and writes `calibration.toml` (least squares geometry, gains measured with it) and
+`calibration.png` beside it (calibration_picture.py).
 """
 
 from __future__ import annotations
@@ -28,11 +29,20 @@ from pathlib import Path
 
 import msgspec
 
+from services.tools.calibration_picture import draw_calibration
 from shared.contract.course import LAP_LEGS
 from shared.contract.keys import Keys
 from shared.contract.messages import Goal, ResetReply, ResetRequest, SimInfo
 from shared.contract.params import RobotParams, dump_params
-from shared.core.calibration import Observations, replayed_odometry_error, seed_estimate, umbmark
+from shared.core.calibration import (
+    LeastSquaresFit,
+    Observations,
+    SeedEstimate,
+    UmbmarkResult,
+    replayed_odometry_error,
+    seed_estimate,
+    umbmark,
+)
 from shared.core.goal_executor import CLOSED_LOOP, GoalExecutor
 from shared.core.inverse_kinematics import DRIVE_WHEEL_SPEED, ROTATE_WHEEL_SPEED
 from shared.core.kinematics import ArcOdometry, wrap_angle
@@ -72,7 +82,13 @@ def calibrate(output: Path, *, sim_args: list[str], log_dir: Path, endpoint: str
     output.parent.mkdir(parents=True, exist_ok=True)
     output.write_bytes(dump_params(report.params))
     print_report(report)
-    print(f"\nwrote {output}: use it with --params {output}")
+    picture = output.with_suffix(".png")
+    draw_calibration(picture, dx=report.dx, dtheta=report.dtheta, seed=report.seed, fit=report.least_squares,
+                     before=report.umbmark_before, after=report.umbmark_after,
+                     title=f"wheelmesh calibrate, {report.params.date}: "
+                           f"{len(report.dx)} runs, {report.least_squares.observations} ticks, "
+                           f"{len(report.umbmark_before.cw_errors)} squares each way")
+    print(f"\nwrote {output}: use it with --params {output}; the pictures: {picture}")
     return report
 
 
@@ -80,11 +96,11 @@ def calibrate(output: Path, *, sim_args: list[str], log_dir: Path, endpoint: str
 class Report:
     dx: list[float]
     dtheta: list[float]
-    seed: object
+    seed: SeedEstimate
     seed_params: RobotParams
-    least_squares: object
-    umbmark_before: object
-    umbmark_after: object
+    least_squares: LeastSquaresFit
+    umbmark_before: UmbmarkResult
+    umbmark_after: UmbmarkResult
     umbmark_params: RobotParams
     params: RobotParams
     held_out: dict[str, tuple[float, float]]  # method -> (end position error m, heading error rad)

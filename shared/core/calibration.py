@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 import statistics
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -108,6 +108,9 @@ class LeastSquaresFit:
     rms_heading_residual: float  # rad per observation
     rms_distance_residual: float  # m per observation
     observations: int
+    # Per observation, for the calibration picture (not part of a fit's identity).
+    heading_residuals: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False, compare=False)
+    distance_residuals: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False, compare=False)
 
 
 def fit_least_squares(
@@ -139,6 +142,8 @@ def fit_least_squares(
         rms_heading_residual=math.sqrt(float(np.mean(heading_residual**2))),
         rms_distance_residual=math.sqrt(float(np.mean(distance_residual**2))),
         observations=n,
+        heading_residuals=heading_residual,
+        distance_residuals=distance_residual,
     )
 
 
@@ -154,6 +159,8 @@ class UmbmarkResult:
     radius_left: float  # corrected
     radius_right: float
     separation: float
+    cw_errors: tuple[tuple[float, float], ...] = ()  # the end errors the centres are made of
+    ccw_errors: tuple[tuple[float, float], ...] = ()
 
 
 def umbmark(
@@ -192,4 +199,6 @@ def umbmark(
         radius_left=mean_radius * 2.0 / (e_d + 1.0),
         radius_right=mean_radius * 2.0 / (1.0 / e_d + 1.0),
         separation=separation * e_b,
+        cw_errors=tuple(map(tuple, cw_errors)),
+        ccw_errors=tuple(map(tuple, ccw_errors)),
     )
