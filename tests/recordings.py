@@ -15,12 +15,13 @@ def verify(path: Path) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=120)
 
 
-def stamps_of(path: Path, entity: str) -> list[int]:
-    """The sim_time of every temporal row of `entity` (a file without its footer reads too)."""
+def stamps_of(path: Path, entity: str, timeline: str = "sim_time") -> list[int]:
+    """The sim_time (or another timeline's value) of every temporal row of `entity` (a file
+    without its footer reads too)."""
     stamps = []
     for chunk in rc.RrdReader(path).stream():
         if chunk.entity_path == entity and not chunk.is_static:
-            stamps += chunk.to_record_batch().column("sim_time").cast(pyarrow.int64()).to_pylist()
+            stamps += chunk.to_record_batch().column(timeline).cast(pyarrow.int64()).to_pylist()
     return stamps
 
 

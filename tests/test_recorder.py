@@ -67,8 +67,13 @@ def test_recording_holds_every_sample_and_the_last_pose_and_verifies(mesh: Local
     odoms: list[Odometry] = []
     truths: dict[int, GroundTruth] = {}  # by stamp: the sim publishes a tick again when it waits long
     mesh.bus.subscribe(mesh.keys.odom_batch, OdometryBatch, lambda batch: odoms.extend(odometry_rows(batch)))
-    mesh.bus.subscribe(mesh.keys.state, StateBatch,
-                       lambda batch: truths.update((t.stamp_ns, t) for _c, _j, t in state_rows(batch)))
+    ticks: dict[int, int] = {}
+
+    def on_state(batch: StateBatch) -> None:
+        for clock, _joints, truth in state_rows(batch):
+            truths[truth.stamp_ns], ticks[clock.stamp_ns] = truth, clock.tick
+
+    mesh.bus.subscribe(mesh.keys.state, StateBatch, on_state)
     driver = LockstepWheelDriver(mesh.bus, mesh.keys, timeout=20.0, with_odometry=True)
     mesh.start("odometry")
     driver.start()
@@ -87,18 +92,24 @@ def test_recording_holds_every_sample_and_the_last_pose_and_verifies(mesh: Local
     assert verify(rrd).returncode == 0
     rows = rows_per_entity(rrd)
     for entity in ("/world/boxes", "/world/course", "/world/ground", "/world/markers", "/description",
-                   "/plots/error/position_m", "/plots/wheels/left/commanded", "/plots/wheels/left/measured"):
+                   "/plots/error", "/plots/wheels", "/world/estimate/body",
+                   "/world/robot/visual_geometries/left_wheel/visual_0", "/world/robot/joints/left_wheel_joint"):
         assert rows[entity] > 0, entity
     description = last_text(rrd, "/description")
     assert "world **boxes**" in description and "from the truth" in description, description
-    # One trajectory sample per row of the batches, at exactly the instants the test saw.
+    # One pose per row of the batches, at exactly the instants the test saw, on both timelines.
     timed = rows_per_entity(rrd, temporal=True)
-    assert timed["/world/trajectory/estimated"] == timed["/world/robot/estimated"] == len(odoms) > 300
-    assert timed["/world/trajectory/true"] == timed["/world/robot/true"] == len(truths)
-    assert sorted(stamps_of(rrd, "/world/trajectory/estimated")) == sorted(m.stamp_ns for m in odoms)
-    assert sorted(stamps_of(rrd, "/world/trajectory/true")) == sorted(truths)
+    assert timed["/world/estimate"] == timed["/plots/error"] == len(odoms) > 300
+    assert timed["/world/robot"] == timed["/plots/wheels"] == len(truths)
+    assert sorted(stamps_of(rrd, "/world/estimate")) == sorted(m.stamp_ns for m in odoms)
+    assert sorted(stamps_of(rrd, "/world/robot")) == sorted(truths)
+    assert sorted(stamps_of(rrd, "/world/robot", "tick")) == sorted(ticks.values())
+    # The trajectories: one strip per second of sim time, stamped at its last pose.
+    seconds = {stamp // 1_000_000_000 for stamp in truths}
+    assert timed["/world/trajectory/true"] == len(seconds)
+    assert max(stamps_of(rrd, "/world/trajectory/true")) == max(truths)
     assert end.odom.stamp_ns == max(m.stamp_ns for m in odoms)
-    assert last_translation(rrd, "/world/robot/estimated") == pytest.approx([end.odom.x, end.odom.y, 0.0], abs=1e-6)
+    assert last_translation(rrd, "/world/estimate") == pytest.approx([end.odom.x, end.odom.y, 0.0], abs=1e-6)
     assert rows["/world/markers"] == 1 and mark.label == "here"
     assert (tmp_path / "mission.png").stat().st_size > 1000
     assert "recording finalised" in recorder.output
@@ -127,4 +138,4 @@ def test_a_recording_stopped_with_sigterm_mid_stream_verifies(mesh: LocalMesh, t
     assert recorder.stop(signal.SIGTERM) == 0
     result = verify(rrd)
     assert result.returncode == 0, result.stderr
-    assert rows_per_entity(rrd)["/world/trajectory/estimated"] > 500
+    assert rows_per_entity(rrd)["/world/estimate"] > 500

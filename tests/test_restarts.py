@@ -100,8 +100,8 @@ def test_a_killed_recorder_continues_in_a_new_segment_and_keeps_what_it_wrote(tm
     assert first.stat().st_size == size_at_kill > 10_000  # never truncated
     assert verify(second).returncode == 0
     assert verify(first).returncode != 0  # killed: no footer, but its chunks read back
-    before = stamps_of(first, "/world/trajectory/true")
-    after = stamps_of(second, "/world/trajectory/true")
+    before = stamps_of(first, "/world/robot")
+    after = stamps_of(second, "/world/robot")
     assert before  # what was sent up to its last flush (every 0.5 s of wall time) before the kill
     ticks = set(before) | set(after)
     assert summary["final"]["stamp_ns"] in ticks
@@ -158,7 +158,7 @@ def test_chaos_one_lap_with_every_consumer_killed_once(tmp_path, uninterrupted):
     assert len(segments) == 2
     ticks = set()
     for segment in segments:
-        ticks |= set(stamps_of(segment, "/world/trajectory/true"))
+        ticks |= set(stamps_of(segment, "/world/robot"))
     assert_every_tick(ticks)
     print(f"chaos: killed {', '.join(f'{v} at {t:.0f} s' for v, t in zip(victims, times, strict=True))}; "
           f"closure {summary['closure']['true_distance_from_start_m']:.4f} m "
@@ -185,7 +185,7 @@ def test_a_consumer_stopped_for_30_s_neither_stops_the_sim_nor_misses_a_tick_unr
     assert ran > 60  # the sim went on (the mission's lap alone is 130 s of sim time)
     assert summary["closure"] == uninterrupted["open-loop"]["closure"]
     ticks = {round(stamp * 60e-9) for segment in sorted(run.run_dir.glob("mission*.rrd"))
-             for stamp in stamps_of(segment, "/world/trajectory/true")}
+             for stamp in stamps_of(segment, "/world/robot")}
     missing = set(range(max(ticks) + 1)) - ticks
     # Every tick is recorded, or counted as missed: the sim keeps 600 s of sim time, and it
     # can run further than that in 30 s once the mission is over (the controller idles).

@@ -32,6 +32,8 @@ import msgspec
 
 from shared.contract.keys import Keys
 from shared.contract.messages import (
+    BASE_FRAME,
+    ODOM_FRAME,
     HistoryRequest,
     Odometry,
     OdometryBatch,
@@ -218,7 +220,7 @@ class OdometryService(Node):
         )
         self.odom_pub.put(self.latest)
         self.tf_pub.put(Transform(
-            stamp_ns=stamp_ns, parent_frame="odom", child_frame="base_link",
+            stamp_ns=stamp_ns, parent_frame=ODOM_FRAME, child_frame=BASE_FRAME,
             translation=(o.x, o.y, 0.0), rotation=quaternion,
         ))
 

@@ -92,6 +92,9 @@ class WheelCommand(Message):
 # --- odometry --------------------------------------------------------------------------
 
 
+ODOM_FRAME, BASE_FRAME = "odom", "base_link"  # the odometry's frames, as in ROS (REP 105)
+
+
 class Odometry(Message):
     stamp_ns: StampNs
     x: float
@@ -101,8 +104,8 @@ class Odometry(Message):
     v: float
     omega: float
     distance: float = 0.0  # path length integrated since the last reset, m
-    frame_id: str = "odom"
-    child_frame_id: str = "base_link"
+    frame_id: str = ODOM_FRAME
+    child_frame_id: str = BASE_FRAME
 
 
 class OdometryBatch(Message):

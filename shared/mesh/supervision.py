@@ -19,6 +19,7 @@ import logging
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -46,6 +47,10 @@ CONFIG_ERROR_STATUS = 2  # what a service exits with on a bad flag or file: a re
 # What a service prints when it fails: argparse's "error:", logging's "ERROR", a traceback's
 # last line ("SomethingError: ...", "...Exception: ...").
 ERROR_LINE = re.compile(r"error|exception", re.IGNORECASE)
+SPAWN_VIEWER = "spawn"  # --viewer without a URL: start one
+VIEWER_PORT = 9876  # Rerun's own default: a viewer already listening there is used as it is
+VIEWER_START_TIMEOUT_S = 30.0
+VIEWER_URL = re.compile(r"rerun(\+https?)?://[^/\s]+/proxy")
 
 
 class ServiceProcess:
@@ -120,6 +125,7 @@ class MeshOptions:
     log_level: str | None = None
     sim_args: list[str] = field(default_factory=list)
     restarts: int = 0  # times each service is started again after it died (0: a death stops the mesh)
+    viewer: str | None = None  # a Rerun viewer's URL the recorder streams to, SPAWN_VIEWER: start one
 
 
 def add_mesh_arguments(parser: argparse.ArgumentParser, *, realtime_default: float = 1.0) -> None:
@@ -140,6 +146,10 @@ def add_mesh_arguments(parser: argparse.ArgumentParser, *, realtime_default: flo
                         help=f"sim seconds per wall second, an upper bound in lockstep; 0 = as fast as possible "
                              f"(default {realtime_default:g})")
     parser.add_argument("--no-record", action="store_true", help="do not start the Rerun recorder")
+    parser.add_argument("--viewer", nargs="?", const=SPAWN_VIEWER, default=None, metavar="URL",
+                        help="also stream the recording, as it is written, to a Rerun viewer: without URL, open one "
+                             f"(it stays open after the run; one already on port {VIEWER_PORT} is used); with URL, "
+                             f"a running one, e.g. rerun+http://127.0.0.1:{VIEWER_PORT}/proxy")
     parser.add_argument("--gui", action="store_true", help="open PyBullet's window")
     parser.add_argument("--log-level", default=None, help="for every service (default INFO)")
     parser.add_argument("--restarts", type=int, default=DEFAULT_RESTARTS, metavar="N",
@@ -163,13 +173,46 @@ def mesh_options(args: argparse.Namespace) -> MeshOptions:
         raise ConfigError("--realtime-factor must be >= 0")
     if not 0 <= args.restarts <= 100:
         raise ConfigError("--restarts must be between 0 and 100")
+    if args.viewer is not None and args.no_record:
+        raise ConfigError("--viewer shows what the recorder sends: it cannot go with --no-record")
+    if args.viewer not in (None, SPAWN_VIEWER) and not VIEWER_URL.fullmatch(args.viewer):
+        raise ConfigError(f"--viewer {args.viewer!r}: expected a URL like rerun+http://127.0.0.1:{VIEWER_PORT}/proxy")
     return MeshOptions(
         robot=args.robot, endpoint=args.endpoint, run_dir=args.run_dir or new_run_dir(),
         params=args.params, control_mode=args.control_mode, control_period=args.control_period,
         lockstep=args.pacing == "lockstep",
         realtime_factor=args.realtime_factor, record=not args.no_record, gui=args.gui,
-        log_level=args.log_level, sim_args=list(args.sim_arg), restarts=args.restarts,
+        log_level=args.log_level, sim_args=list(args.sim_arg), restarts=args.restarts, viewer=args.viewer,
     )
+
+
+def viewer_url(viewer: str) -> str:
+    return f"rerun+http://127.0.0.1:{VIEWER_PORT}/proxy" if viewer == SPAWN_VIEWER else viewer
+
+
+def spawn_viewer(timeout: float = VIEWER_START_TIMEOUT_S) -> None:
+    """Open the Rerun viewer on VIEWER_PORT, unless one listens there already; returns once
+    it accepts connections. It runs in a session of its own with its output discarded, so
+    it stays open after the run and holds none of our pipes."""
+    if _listening(VIEWER_PORT):
+        return
+    viewer = subprocess.Popen([sys.executable, "-m", "rerun", "--port", str(VIEWER_PORT)], stdin=subprocess.DEVNULL,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.monotonic() + timeout
+    while not _listening(VIEWER_PORT):
+        if viewer.poll() is not None:
+            raise ConfigError(f"--viewer: the Rerun viewer exited with status {viewer.returncode} before it listened "
+                              f"on port {VIEWER_PORT} (no display? then use --viewer URL for one elsewhere)")
+        if time.monotonic() > deadline:
+            raise ConfigError(f"--viewer: the Rerun viewer did not listen on port {VIEWER_PORT} within {timeout:g} s")
+        time.sleep(0.1)
+    log.info("Rerun viewer started (pid %d) on port %d", viewer.pid, VIEWER_PORT)
+
+
+def _listening(port: int) -> bool:
+    with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), timeout=0.5):
+        return True
+    return False
 
 
 def new_run_dir(root: Path = Path("runs")) -> Path:
@@ -214,11 +257,14 @@ class ServiceMesh:
             "markers": ["markers", *connect, "--file", str(o.run_dir / "markers.jsonl")],
         }
         if o.record:
-            commands["recorder"] = ["recorder", *connect, "--save", str(o.run_dir / "mission.rrd")]
+            viewer = [] if o.viewer is None else ["--connect-viewer", viewer_url(o.viewer)]
+            commands["recorder"] = ["recorder", *connect, "--save", str(o.run_dir / "mission.rrd"), *viewer]
         return {name: [argv[0], *self._common(), *argv[1:]] for name, argv in commands.items()}
 
     def start(self) -> None:
         self.options.run_dir.mkdir(parents=True, exist_ok=True)
+        if self.options.viewer == SPAWN_VIEWER:
+            spawn_viewer()
         for name, argv in self.service_commands().items():
             self.services[name] = ServiceProcess(name, argv, self.options.run_dir / f"{name}.log")
         log.info("started %s; logs in %s", ", ".join(f"{name} pid {service.proc.pid}"

@@ -3,7 +3,8 @@
 Open the result with `rerun runs/<timestamp>/mission.rrd`: a top-down view of the course
 with the true (green) and estimated (orange) robots and trajectories, the markers and
 the boxes, beside time series of the odometry error, the wheel speeds (commanded and
-measured) and the controller's state, all on the `sim_time` timeline (scene.py).
+measured), the per-lap figures and the controller's state timeline, all on the `sim_time`
+and `tick` timelines (scene.py).
 
 Zenoh callbacks only queue the raw sample; the node's thread decodes (counted by the
 bus), buffers rows and sends them to Rerun as columns every half second (never the whole
@@ -12,8 +13,8 @@ still have from before (`sim/history`, `odom/history`), so a run is recorded fro
 start. A restarted recorder never truncates: it writes the next free segment
 (`mission.1.rrd`, ...) with the same recording id, and `rerun mission*.rrd` opens the
 segments as one recording; after a SIGKILL a segment has no footer, but what was sent
-(every FLUSH_EVERY_S) is on disk and reads back. SIGINT/SIGTERM flush the last batch and finalise the file, which then
-passes `rerun rrd verify`. A PNG of the two trajectories and the markers is written
+(every FLUSH_EVERY_S) is on disk and reads back. SIGINT/SIGTERM flush the last batch and
+finalise the file, which then passes `rerun rrd verify`. A PNG of the two trajectories and the markers is written
 beside the recording for people without the viewer (picture.py).
 """
 
@@ -33,36 +34,55 @@ import msgspec
 import numpy as np
 import rerun as rr
 
-from services.nodes.recorder.picture import draw_trajectories
+from services.nodes.recorder.picture import draw_trajectories, lap_figures
 from services.nodes.recorder.scene import (
+    ACTION_ENTITY,
+    ERROR_ENTITY,
+    ESTIMATE_ENTITY,
     MARKER_COLOR,
+    TICK_TIMELINE,
     TIMELINE,
+    TRAJECTORY_HEIGHT,
     TRUE_COLOR,
+    TRUTH_ENTITY,
+    WHEELS_ENTITY,
     blueprint,
-    log_robots,
-    log_series_styles,
+    log_estimate_frames,
+    log_styles,
+    log_true_robot,
     log_world,
+    wheel_entity,
 )
+from shared.contract.course import parse_leg_label
 from shared.contract.keys import Keys
 from shared.contract.messages import (
+    BASE_FRAME,
+    ODOM_FRAME,
     ControllerStatus,
     Marker,
     Message,
     OdometryBatch,
     SimInfo,
     StateBatch,
+    Transform,
     rows_after,
 )
 from shared.core.figures import heading_error, position_error
 from shared.core.history import StampedHistory
-from shared.mesh.batch_history import fetch_history
+from shared.mesh.batch_history import HISTORY_ROWS, fetch_history
 from shared.mesh.bus import Bus, RawSample, RequestError
 from shared.mesh.service import Node, ServiceContext, add_service_arguments
 
 GAP_RETRY_S = 1.0  # wall s between attempts to fetch missed rows (our link may still be coming back)
 GAP_GIVE_UP_S = 60.0
 FLUSH_EVERY_S = 0.5  # wall time between batches sent to Rerun
-ERROR_HISTORY = 600  # poses kept per stream to pair truth and estimate by stamp
+FINAL_FLUSH_S = 8.0  # wall s the last flush may take (a viewer sink that cannot connect would block it)
+# Poses kept per stream to pair truth and estimate by stamp: as many as a history fetch
+# can bring at once (a late recorder catches up on minutes of both).
+ERROR_HISTORY = HISTORY_ROWS
+STRIP_NS = 1_000_000_000  # a trajectory is sent as one strip per second of sim time,
+STRIP_EVERY = 6  # of every 6th pose (10 Hz, 15 mm apart at full speed: a line; every pose is in the transforms)
+WHEEL_EVERY_TICKS = 6  # the wheels' drawn rotation at 10 Hz: a picture, not a measurement
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -112,11 +132,14 @@ class _Columns:
         for name, value in values.items():
             self.values.setdefault(name, []).extend(value)
 
-    def take(self) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        stamps = np.asarray(self.stamps, dtype=np.int64)
-        values = {name: np.asarray(column, dtype=np.float64) for name, column in self.values.items()}
-        self.stamps.clear()
-        self.values.clear()
+    def take(self, count: int | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """The first `count` rows (all by default) as arrays, removed from the buffer."""
+        count = len(self.stamps) if count is None else count
+        stamps = np.asarray(self.stamps[:count], dtype=np.int64)
+        values = {name: np.asarray(column[:count], dtype=np.float64) for name, column in self.values.items()}
+        del self.stamps[:count]
+        for column in self.values.values():
+            del column[:count]
         return stamps, values
 
 
@@ -142,11 +165,13 @@ class Recorder(Node):
         self.path = path
         self.segment = free_segment(path)  # the file this process writes: never one that exists
         self.pending: dict[str, _Columns] = {}
+        self.strips: dict[str, _Columns] = {"true": _Columns(), "estimated": _Columns()}  # points not yet in a strip
+        self.strip_ends: dict[str, tuple[float, float]] = {}  # the last point sent per trajectory
         self.truth: StampedHistory[tuple[float, float, float]] = StampedHistory(ERROR_HISTORY)
         self.odom: StampedHistory[tuple[float, float, float]] = StampedHistory(ERROR_HISTORY)
         self.paths: dict[str, list[tuple[float, float]]] = {"true": [], "estimated": []}
-        self.path_ends: dict[str, tuple[float, float]] = {}  # the last point sent per trajectory
         self.markers: list[Marker] = []
+        self.laps_logged = 0  # laps whose figures are series already
         self.last_action = ""
         self.last_state_ns = -1  # the newest row of the sim's state recorded
         self.last_tick: int | None = None  # its tick (a gap after it is fetched from the sim's history)
@@ -157,6 +182,8 @@ class Recorder(Node):
         self.backlog: list[StateBatch | OdometryBatch] | None = None  # what arrived meanwhile, in order
         self.next_gap_try = 0.0
         self.info: SimInfo | None = None
+        self.wheel_joints: dict[str, rr.urdf.UrdfJoint] = {}
+        self.estimate_frames = (ODOM_FRAME, BASE_FRAME)  # until the transform names them
         self.next_flush = time.monotonic() + FLUSH_EVERY_S
 
         def route(message_type: type[Message], handler: Callable[[Any], None]):
@@ -166,6 +193,7 @@ class Recorder(Node):
         self.routes = {
             keys.state: route(StateBatch, self._on_state),
             keys.odom_batch: route(OdometryBatch, self._on_odometry),
+            keys.tf_odom_base_link: route(Transform, self._on_transform),
             keys.controller_status: route(ControllerStatus, self._on_status),
             keys.marker_added: route(Marker, self._on_marker),
         }
@@ -176,6 +204,7 @@ class Recorder(Node):
         self.run_id = f"{keys.robot}-{uuid.uuid5(uuid.NAMESPACE_URL, str(path.resolve()))}"
         self.mode = ""  # the controller's, from its status
         self.rec = rr.RecordingStream("wheelmesh", recording_id=self.run_id)
+        self.rec.set_log_time_enabled(False)  # sim time and tick are the timelines; wall time means nothing here
         sinks = [rr.FileSink(str(self.segment))]
         if serve:
             sinks.append(rr.GrpcServerSink())
@@ -183,8 +212,8 @@ class Recorder(Node):
             sinks.append(rr.GrpcSink(viewer_url) if viewer_url else rr.GrpcSink())
         self.rec.set_sinks(*sinks, default_blueprint=blueprint())
         self.rec.send_recording_name(f"wheelmesh {keys.robot} {time.strftime('%Y-%m-%d %H:%M:%S')}")
-        log_robots(self.rec)
-        log_series_styles(self.rec)
+        log_styles(self.rec)
+        log_estimate_frames(self.rec, *self.estimate_frames)
         self.on(RawSample, self._on_sample)
         bus.subscribe_raw(keys.everything, self.inbox)
         self.serve_stats()
@@ -204,9 +233,12 @@ class Recorder(Node):
 
     def on_stop(self) -> None:
         self.handle_pending()
-        self._flush()
+        self._flush(final=True)
         self._describe()
-        self.rec.flush()
+        try:
+            self.rec.flush(timeout_sec=FINAL_FLUSH_S)
+        except Exception as exc:  # noqa: BLE001  (the SDK raises its own: a viewer sink that never connected)
+            self.log.warning("not everything reached the viewer: %s", exc)
         self.rec.disconnect()  # closes the file sink: writes the footer
         self.log.info("received per key: %s", dict(sorted(self.bus.received.items())))
         if self.bus.malformed:
@@ -225,6 +257,7 @@ class Recorder(Node):
         except RequestError:
             return
         log_world(self.rec, self.info)
+        self.wheel_joints = log_true_robot(self.rec, self.info)
         self._describe()
 
     def _describe(self) -> None:
@@ -233,18 +266,31 @@ class Recorder(Node):
         lines = [f"# wheelmesh: robot `{self.keys.robot}`", ""]
         if info is not None:
             lines.append(f"- world **{info.world}**, {info.pacing}, physics {info.physics_hz:g} Hz, "
-                         f"state {info.control_hz:g} Hz")
+                         f"state {info.control_hz:g} Hz; nominal wheel radius {info.nominal.radius:g} m, "
+                         f"separation {info.nominal.separation:g} m")
         if self.mode:
             lines.append(f"- controller **{self.mode}**")
         if self.last_tick is not None:
             lines.append(f"- recorded up to sim time {self.last_state_ns * 1e-9:.1f} s (tick {self.last_tick}); "
-                         f"{len([m for m in self.markers if m.label.startswith('lap')])} drive markers")
+                         f"{len([m for m in self.markers if parse_leg_label(m.label)])} drive markers")
+        laps = lap_figures(self.markers)
+        if laps:
+            lap, error, distance = laps[-1]
+            lines.append(f"- after lap {lap}: odometry {error * 1000:.1f} mm from the truth, the robot "
+                         f"{distance * 1000:.1f} mm from its start")
         if self.last_error is not None:
             stamp, position, heading = self.last_error
             lines.append(f"- odometry at {stamp * 1e-9:.1f} s: {position:.4f} m and {math.degrees(heading):.2f} deg "
                          "from the truth")
-        lines += ["", "Truth green, odometry orange (the wireframe body above the true one); red: markers."]
+        lines += ["", "Truth green (the robot from its URDF), odometry orange (the wireframe above it); "
+                  "red: markers, labelled for the lap of the newest."]
         self.rec.log("description", rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN), static=True)
+
+    def _set_time(self, stamp_ns: int) -> None:
+        """The time of the next `log` call (single events; rows go out as columns)."""
+        self.rec.set_time(TIMELINE, duration=np.timedelta64(stamp_ns, "ns"))
+        if self.info is not None:
+            self.rec.set_time(TICK_TIMELINE, sequence=round(stamp_ns * self.info.control_hz * 1e-9))
 
     # -- per message: buffer rows ---------------------------------------------------------
 
@@ -254,8 +300,10 @@ class Recorder(Node):
             columns = self.pending[entity] = _Columns()
         return columns
 
-    def _poses(self, role: str, stamps: list[int], x: list[float], y: list[float], theta: list[float]) -> None:
-        self._columns(f"world/robot/{role}").extend(stamps, x=x, y=y, theta=theta)
+    def _poses(self, role: str, entity: str, stamps: list[int], x: list[float], y: list[float],
+               theta: list[float]) -> None:
+        self._columns(entity).extend(stamps, x=x, y=y, theta=theta)
+        self.strips[role].extend(stamps, x=x, y=y)
         self.paths[role].extend(zip(x, y, strict=True))
 
     def _on_state(self, batch: StateBatch) -> None:
@@ -322,15 +370,18 @@ class Recorder(Node):
         first = fresh[0]  # rows are in time order: the fresh ones are the last
         stamps = batch.stamp_ns[first:]
         x, y, theta = batch.x[first:], batch.y[first:], batch.theta[first:]
-        self._poses("true", stamps, x, y, theta)
+        self._poses("true", TRUTH_ENTITY, stamps, x, y, theta)
         for stamp, pose in zip(stamps, zip(x, y, theta, strict=True), strict=True):
             self.truth.add(stamp, pose)
             self._error(stamp)
-        for side in ("left", "right"):
-            self._columns(f"plots/wheels/{side}/measured").extend(
-                stamps, scalars=getattr(batch, f"{side}_velocity")[first:])
-            self._columns(f"plots/wheels/{side}/commanded").extend(
-                stamps, scalars=getattr(batch, f"command_{side}")[first:])
+        self._columns(WHEELS_ENTITY).extend(  # the columns of scene.SERIES[WHEELS_ENTITY]
+            stamps, series=list(zip(batch.left_velocity[first:], batch.command_left[first:],
+                                    batch.right_velocity[first:], batch.command_right[first:], strict=True)))
+        drawn = [i for i in range(first, len(batch.tick)) if batch.tick[i] % WHEEL_EVERY_TICKS == 0]
+        for joint, positions in zip(batch.joints, (batch.left_position, batch.right_position), strict=True):
+            if joint in self.wheel_joints and drawn:
+                self._columns(wheel_entity(joint)).extend([batch.stamp_ns[i] for i in drawn],
+                                                           angle=[positions[i] for i in drawn])
 
     def _on_odometry(self, batch: OdometryBatch) -> None:
         if self.backlog is not None:
@@ -350,10 +401,16 @@ class Recorder(Node):
             if not batch.stamp_ns:
                 return
         self.last_odom_ns = batch.stamp_ns[-1]
-        self._poses("estimated", batch.stamp_ns, batch.x, batch.y, batch.theta)
+        self._poses("estimated", ESTIMATE_ENTITY, batch.stamp_ns, batch.x, batch.y, batch.theta)
         for stamp, x, y, theta in zip(batch.stamp_ns, batch.x, batch.y, batch.theta, strict=True):
             self.odom.add(stamp, (x, y, theta))
             self._error(stamp)
+
+    def _on_transform(self, m: Transform) -> None:
+        """The estimate's frames as the odometry names them (its poses come in the batches)."""
+        if (m.parent_frame, m.child_frame) != self.estimate_frames:
+            self.estimate_frames = (m.parent_frame, m.child_frame)
+            log_estimate_frames(self.rec, *self.estimate_frames)
 
     def _error(self, stamp_ns: int) -> None:
         """Odometry against truth, once both poses of a stamp are in."""
@@ -361,60 +418,120 @@ class Recorder(Node):
             return
         truth, odom = self.truth[stamp_ns], self.odom[stamp_ns]
         self.last_error = (stamp_ns, position_error(odom, truth), heading_error(odom, truth))
-        self._scalar("plots/error/position_m", stamp_ns, self.last_error[1])
-        self._scalar("plots/error/heading_rad", stamp_ns, self.last_error[2])
-
-    def _scalar(self, entity: str, stamp_ns: int, value: float) -> None:
-        self._columns(entity).add(stamp_ns, scalars=value)
+        self._columns(ERROR_ENTITY).add(stamp_ns, series=self.last_error[1:])
 
     def _on_status(self, m: ControllerStatus) -> None:
-        self._scalar("plots/controller/queue_length", m.stamp_ns, m.queue_length)
-        self._scalar("plots/controller/goals_done", m.stamp_ns, m.goals_done)
+        self._columns("plots/controller/queue_length").add(m.stamp_ns, scalars=m.queue_length)
+        self._columns("plots/controller/goals_done").add(m.stamp_ns, scalars=m.goals_done)
         self.mode = m.mode
         if m.current_action != self.last_action:
             self.last_action = m.current_action
-            self.rec.set_time(TIMELINE, duration=np.timedelta64(m.stamp_ns, "ns"))
-            self.rec.log("plots/controller/action", rr.TextLog(m.current_action))
+            self._set_time(m.stamp_ns)
+            # Two lanes: the kind of action (coloured, see scene.ACTION_KINDS) and the action itself.
+            self.rec.log(ACTION_ENTITY, rr.StateChange(state=[m.current_action.split()[0], m.current_action]))
 
     def _on_marker(self, m: Marker) -> None:
         self.markers.append(m)
-        self.rec.set_time(TIMELINE, duration=np.timedelta64(m.stamp_ns, "ns"))
+        self._set_time(m.stamp_ns)
         with_odom = [k for k in self.markers if k.odom is not None]
         self.rec.log("world/markers", rr.Points3D(
-            [(k.odom.x, k.odom.y, 0.02) for k in with_odom], labels=[k.label or str(k.index) for k in with_odom],
-            colors=[MARKER_COLOR], radii=[0.04]))
+            [(k.odom.x, k.odom.y, 0.02) for k in with_odom], colors=[MARKER_COLOR], radii=[0.04]))
+        # The newest lap's markers labelled, with the mission's start and end (all of them
+        # would be past the viewer's label limit).
+        lap = max((leg[0] for leg in map(parse_leg_label, (k.label for k in self.markers)) if leg), default=None)
+        this_lap = [k for k in with_odom if self._lap_of(k) in (lap, None)]
+        self.rec.log("world/markers/this_lap", rr.Points3D(
+            [(k.odom.x, k.odom.y, 0.03) for k in this_lap], labels=[k.label or str(k.index) for k in this_lap],
+            colors=[MARKER_COLOR], radii=[0.05]))
         with_truth = [k for k in self.markers if k.truth is not None]
         self.rec.log("world/markers/true", rr.Points3D(
             [(k.truth.x, k.truth.y, 0.02) for k in with_truth], colors=[TRUE_COLOR], radii=[0.03]))
+        laps = lap_figures(self.markers)
+        for lap_number, error, distance in laps[self.laps_logged:]:
+            self.rec.log("plots/laps/odometry_error_m", rr.Scalars(error))
+            self.rec.log("plots/laps/distance_from_start_m", rr.Scalars(distance))
+            self.log.info("lap %d: odometry %.4f m from the truth, the robot %.4f m from its start",
+                          lap_number, error, distance)
+        self.laps_logged = len(laps)
+
+    @staticmethod
+    def _lap_of(marker: Marker) -> int | None:
+        """The lap of a drive's marker, None for others (the mission's start and end)."""
+        leg = parse_leg_label(marker.label)
+        return leg[0] if leg else None
 
     # -- batches ---------------------------------------------------------------------------
 
-    def _flush(self) -> None:
+    def _times(self, stamps: np.ndarray) -> list[rr.TimeColumn]:
+        times = [rr.TimeColumn(TIMELINE, duration=stamps.astype("timedelta64[ns]"))]
+        if self.info is not None:
+            # Exact: a stamp is a whole number of physics steps, a tick a fixed number of them.
+            ticks = np.rint(stamps * (self.info.control_hz * 1e-9)).astype(np.int64)
+            times.append(rr.TimeColumn(TICK_TIMELINE, sequence=ticks))
+        return times
+
+    def _flush(self, *, final: bool = False) -> None:
+        if self.info is None and not final:
+            return  # the tick timeline needs the sim's rates: wait for sim/info
         for entity, columns in self.pending.items():
             if not columns.stamps:
                 continue
             stamps, values = columns.take()
-            times = [rr.TimeColumn(TIMELINE, duration=stamps.astype("timedelta64[ns]"))]
+            times = self._times(stamps)
             if "scalars" in values:
                 self.rec.send_columns(entity, indexes=times, columns=rr.Scalars.columns(scalars=values["scalars"]))
+            elif "series" in values:  # several series of one entity, a row of values per stamp
+                self.rec.send_columns(entity, indexes=times, columns=rr.Scalars.columns(scalars=values["series"]))
+            elif "angle" in values:
+                self._send_wheel(entity, times, values["angle"])
             else:
-                self._send_poses(entity.rsplit("/", 1)[-1], times, values["x"], values["y"], values["theta"])
+                self._send_poses(entity, times, values["x"], values["y"], values["theta"])
+        for role, points in self.strips.items():
+            self._send_strips(role, points, final=final)
 
-    def _send_poses(self, role: str, times: list, x: np.ndarray, y: np.ndarray, theta: np.ndarray) -> None:
-        """The robot's pose, and one short trajectory segment per sample from the one
-        before (the view's time range draws them all)."""
+    def _send_poses(self, entity: str, times: list, x: np.ndarray, y: np.ndarray, theta: np.ndarray) -> None:
+        # The true base_link is on the wheel axle (the URDF's), the odometry's on the ground.
+        height = np.full_like(x, self.info.nominal.radius if entity == TRUTH_ENTITY and self.info else 0.0)
         zeros = np.zeros_like(x)
-        self.rec.send_columns(f"world/robot/{role}", indexes=times, columns=rr.Transform3D.columns(
-            translation=np.column_stack([x, y, zeros]),
+        self.rec.send_columns(entity, indexes=times, columns=rr.Transform3D.columns(
+            translation=np.column_stack([x, y, height]),
             quaternion=np.column_stack([zeros, zeros, np.sin(theta / 2), np.cos(theta / 2)])))
-        previous = self.path_ends.get(role, (x[0], y[0]))
-        self.path_ends[role] = (x[-1], y[-1])
-        lift = np.full_like(x, 0.005)
-        starts = np.column_stack([np.concatenate([[previous[0]], x[:-1]]), np.concatenate([[previous[1]], y[:-1]]),
-                                  lift])
-        ends = np.column_stack([x, y, lift])
-        self.rec.send_columns(f"world/trajectory/{role}", indexes=times, columns=rr.LineStrips3D.columns(
-            strips=np.stack([starts, ends], axis=1).astype(np.float32)))
+
+    def _send_wheel(self, entity: str, times: list, angles: np.ndarray) -> None:
+        joint = self.wheel_joints[entity.rsplit("/", 1)[-1]]
+        # The frames were logged once (scene.log_true_robot): only the motion per row.
+        moving = {rr.Transform3D.descriptor_translation().component, rr.Transform3D.descriptor_quaternion().component}
+        columns = [c for c in joint.compute_transform_columns(angles.tolist(), clamp=False)
+                   if c.component_descriptor().component in moving]
+        self.rec.send_columns(entity, indexes=times, columns=columns)
+
+    def _send_strips(self, role: str, points: _Columns, *, final: bool) -> None:
+        """One line strip per whole second of sim time (every STRIP_EVERY-th point and the
+        last), stamped at its last point and starting where the one before ended; the
+        current second waits unless `final`."""
+        if not points.stamps:
+            return
+        seconds = np.asarray(points.stamps, dtype=np.int64) // STRIP_NS
+        complete = len(seconds) if final else int(np.searchsorted(seconds, seconds[-1]))
+        if complete == 0:
+            return
+        stamps, values = points.take(complete)
+        x, y = values["x"], values["y"]
+        cuts = np.flatnonzero(np.diff(seconds[:complete])) + 1
+        strips, ends = [], []
+        previous = self.strip_ends.get(role, (x[0], y[0]))
+        for xs, ys, last in zip(np.split(x, cuts), np.split(y, cuts), np.split(stamps, cuts), strict=True):
+            index = np.arange(len(xs))
+            drawn = (index % STRIP_EVERY == STRIP_EVERY - 1) | (index == len(xs) - 1)
+            xs, ys = xs[drawn], ys[drawn]
+            strip = np.column_stack([np.concatenate([[previous[0]], xs]), np.concatenate([[previous[1]], ys]),
+                                     np.full(len(xs) + 1, TRAJECTORY_HEIGHT[role])])
+            strips.append(strip.astype(np.float32))
+            ends.append(last[-1])
+            previous = (xs[-1], ys[-1])
+        self.strip_ends[role] = previous
+        self.rec.send_columns(f"world/trajectory/{role}", indexes=self._times(np.asarray(ends, dtype=np.int64)),
+                              columns=rr.LineStrips3D.columns(strips=strips))
 
     def write_png(self, path: Path) -> None:
         try:

@@ -44,59 +44,9 @@ import pybullet_data  # noqa: E402  (after pybullet, which it belongs to)
 from services.nodes.sim.robot import TrueRobot  # noqa: E402
 from shared.contract.course import DEFAULT_WORLD, WORLDS  # noqa: E402
 from shared.contract.messages import Box  # noqa: E402
+from shared.contract.robot_model import robot_urdf  # noqa: E402
 
-CHASSIS_SIZE = (0.30, 0.26, 0.08)  # m, x y z
-CHASSIS_OFFSET_X = -0.06  # chassis centre behind the axle: the caster carries some load
-CASTER_RADIUS = 0.025
-CASTER_X = -0.18
 SOLVER_ITERATIONS = 100
-
-
-def robot_urdf(robot: TrueRobot) -> str:
-    """URDF of the robot; base_link sits on the wheel axle, mid-way between the wheels."""
-    mean_radius = (robot.radius_left + robot.radius_right) / 2.0
-    cx, cy, cz = CHASSIS_SIZE
-    caster_z = -mean_radius + CASTER_RADIUS
-
-    def wheel(side: str, y: float, radius: float) -> str:
-        z = radius - mean_radius  # each wheel's lowest point on the ground
-        return f"""
-  <link name="{side}_wheel">
-    <inertial><mass value="{robot.wheel_mass}"/>
-      <inertia ixx="{robot.wheel_mass * radius**2 / 4}" iyy="{robot.wheel_mass * radius**2 / 2}"
-               izz="{robot.wheel_mass * radius**2 / 4}" ixy="0" ixz="0" iyz="0"/></inertial>
-    <visual><origin rpy="{math.pi / 2} 0 0"/><geometry><cylinder radius="{radius}" length="0.025"/></geometry>
-      <material name="tyre"><color rgba="0.1 0.1 0.1 1"/></material></visual>
-    <collision><geometry><sphere radius="{radius}"/></geometry></collision>
-  </link>
-  <joint name="{side}_wheel_joint" type="continuous">
-    <parent link="base_link"/><child link="{side}_wheel"/>
-    <origin xyz="0 {y} {z}"/><axis xyz="0 1 0"/>
-  </joint>"""
-
-    left = wheel("left", robot.separation / 2.0, robot.radius_left)
-    right = wheel("right", -robot.separation / 2.0, robot.radius_right)
-    return f"""<?xml version="1.0"?>
-<robot name="diffbot">
-  <link name="base_link">
-    <inertial><origin xyz="{CHASSIS_OFFSET_X} 0 {cz / 2}"/><mass value="{robot.chassis_mass}"/>
-      <inertia ixx="{robot.chassis_mass * (cy**2 + cz**2) / 12}" iyy="{robot.chassis_mass * (cx**2 + cz**2) / 12}"
-               izz="{robot.chassis_mass * (cx**2 + cy**2) / 12}" ixy="0" ixz="0" iyz="0"/></inertial>
-    <visual><origin xyz="{CHASSIS_OFFSET_X} 0 {cz / 2}"/><geometry><box size="{cx} {cy} {cz}"/></geometry>
-      <material name="body"><color rgba="0.2 0.45 0.8 1"/></material></visual>
-    <collision><origin xyz="{CHASSIS_OFFSET_X} 0 {cz / 2}"/>
-      <geometry><box size="{cx} {cy} {cz}"/></geometry></collision>
-  </link>
-  <link name="caster">
-    <inertial><mass value="0.05"/><inertia ixx="1e-5" iyy="1e-5" izz="1e-5" ixy="0" ixz="0" iyz="0"/></inertial>
-    <visual><geometry><sphere radius="{CASTER_RADIUS}"/></geometry></visual>
-    <collision><geometry><sphere radius="{CASTER_RADIUS}"/></geometry></collision>
-  </link>
-  <joint name="caster_joint" type="fixed">
-    <parent link="base_link"/><child link="caster"/><origin xyz="{CASTER_X} 0 {caster_z}"/>
-  </joint>{left}{right}
-</robot>
-"""
 
 
 class Physics:
@@ -121,7 +71,8 @@ class Physics:
         self._mean_radius = (robot.radius_left + robot.radius_right) / 2.0
         with tempfile.TemporaryDirectory() as tmp:
             urdf = Path(tmp) / "diffbot.urdf"
-            urdf.write_text(robot_urdf(robot))
+            urdf.write_text(robot_urdf(robot.radius_left, robot.radius_right, robot.separation,
+                                       chassis_mass=robot.chassis_mass, wheel_mass=robot.wheel_mass))
             self.body = self._p.loadURDF(str(urdf), basePosition=(0, 0, self._mean_radius))
         joint_index = {
             self._p.getJointInfo(self.body, i)[1].decode(): i for i in range(self._p.getNumJoints(self.body))
