@@ -127,13 +127,16 @@ def wait_for(predicate: Callable[[], object], timeout: float = 10.0, interval: f
     raise AssertionError(f"timed out after {timeout:g} s waiting for {what or predicate}")
 
 
-def run_up_and_mission(tmp_path: Path, *up_args: str, laps: int = 1) -> tuple[dict, list[Odometry], Tap]:
-    """`wheelmesh up` (lockstep, as fast as possible) + `wheelmesh mission boxes`, with a
-    tap on the mesh; the summary, the odometry stream of the mission, and the tap."""
+def run_up_and_mission(tmp_path: Path, *up_args: str, laps: int = 1,
+                       record: bool = False) -> tuple[dict, list[Odometry], Tap]:
+    """`wheelmesh up` (lockstep, as fast as possible; the recorder only if `record`) +
+    `wheelmesh mission boxes`, with a tap on the mesh; the summary, the odometry stream
+    of the mission, and the tap."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     run_dir = tmp_path / "run"
-    up = ServiceProcess("up", ["up", "--endpoint", endpoint, "--run-dir", str(run_dir), "--no-record",
-                               "--realtime-factor", "0", *up_args], tmp_path / "up.log")
+    up = ServiceProcess("up", ["up", "--endpoint", endpoint, "--run-dir", str(run_dir),
+                               *([] if record else ["--no-record"]), "--realtime-factor", "0", *up_args],
+                        tmp_path / "up.log")
     tap = None
     try:
         wait_for(lambda: "running; run directory" in up.output, timeout=60, what="wheelmesh up")

@@ -36,11 +36,13 @@ def test_two_lockstep_runs_of_a_lap_are_bit_identical(tmp_path, mode):
     assert odometry_values(first_stream) == odometry_values(second_stream)
 
 
-def test_a_run_under_cpu_load_is_bit_identical_to_one_without(tmp_path):
+def test_a_run_with_the_recorder_under_cpu_load_is_bit_identical_to_a_quiet_one_without(tmp_path):
     quiet, quiet_stream, _ = run_up_and_mission(tmp_path / "quiet")
     burners = [subprocess.Popen([sys.executable, "-c", BURN]) for _ in range(2)]  # both cores busy
     try:
-        loaded, loaded_stream, _ = run_up_and_mission(tmp_path / "loaded")
+        # The recorder's catch-up keeps the sim busy while the mission holds it to start:
+        # the run counts from the tick the new world started at, whenever that is.
+        loaded, loaded_stream, _ = run_up_and_mission(tmp_path / "loaded", record=True)
     finally:
         for burner in burners:
             burner.kill()

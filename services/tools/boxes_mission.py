@@ -208,11 +208,15 @@ class BoxesMission:
         # Hold a lockstep sim at one tick while the world, the odometry and the goals are
         # set: the run then starts at the same instant whatever the requests' timing.
         with LockstepHold(self.bus, self.keys, "mission") as now_ns:
-            self._request(self.keys.sim_reset, ResetRequest(fresh_physics=True), ResetReply, ready_timeout)
-            # From the held tick on, whatever of the old world is still on its way.
-            odom = self._request(self.keys.odom_reset, ResetRequest(after_stamp_ns=now_ns), Odometry, ready_timeout)
+            reset = self._request(self.keys.sim_reset, ResetRequest(fresh_physics=True), ResetReply, ready_timeout)
+            # Everything counts from the tick the new world started at: the sim may have
+            # stepped a few ticks before it saw the hold (a busy sim at 100x real time).
+            world_ns = max(now_ns, reset.stamp_ns)
+            # From then on, whatever of the old world is still on its way.
+            odom = self._request(self.keys.odom_reset, ResetRequest(after_stamp_ns=world_ns), Odometry,
+                                 ready_timeout)
             # Start once the odometry's reset has taken effect and the robot has settled.
-            start_ns = now_ns + int(SETTLE_S * 1e9)
+            start_ns = world_ns + int(SETTLE_S * 1e9)
             reply = self.bus.request(self.keys.controller_goals, GoalsRequest(goals=goals, start_stamp_ns=start_ns),
                                      GoalsReply, timeout=10.0)
         self.controller_present = True  # it answered: from now on its going away counts
