@@ -31,6 +31,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
                  "Rerun recorder: everything under the robot's prefix into a .rrd file"),
     # tools
     "router": ("services.tools.router", "a Zenoh router, for services in client mode (docker compose)"),
+    "secure": ("services.tools.secure", "secure init DIR: a certificate authority, role certificates, access rules"),
     "up": ("services.tools.up", "start every service as its own process and supervise them"),
     "mission": ("services.tools.mission", "client: drive the seed's laps around the boxes, print Table 3"),
     "calibrate": ("services.tools.calibrate",

@@ -23,11 +23,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="extra argument for its `wheelmesh sim`, e.g. --sim-arg=--true-separation=0.33")
     parser.add_argument("--seed", type=int, default=1, help="random seed of the mixed-motion segments")
     parser.add_argument("--log-dir", type=Path, default=Path("runs/calibration"), help="where the sim logs")
+    parser.add_argument("--secure", metavar="DIR", default=None,
+                        help="a secure mesh with the secrets in DIR (`wheelmesh secure init DIR`)")
 
 
 def run(args: argparse.Namespace) -> int:
     if args.runs < 3 or args.segments < 3 or args.umbmark_runs < 1 or not 0.5 <= args.side <= 5:
         raise ConfigError("need --runs >= 3, --segments >= 3, --umbmark-runs >= 1, 0.5 <= --side <= 5")
     calibrate(args.output, sim_args=args.sim_arg, log_dir=args.log_dir, endpoint=args.endpoint, runs=args.runs,
-              segments=args.segments, umbmark_runs=args.umbmark_runs, side=args.side, seed=args.seed)
+              segments=args.segments, umbmark_runs=args.umbmark_runs, side=args.side, seed=args.seed,
+              secure=args.secure)
     return 0

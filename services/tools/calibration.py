@@ -57,13 +57,16 @@ SIM_START_TIMEOUT_S = 30.0
 
 
 def calibrate(output: Path, *, sim_args: list[str], log_dir: Path, endpoint: str | None = None, runs: int = 10,
-              segments: int = 40, umbmark_runs: int = 5, side: float = 2.0, seed: int = 1) -> Report:
-    """The whole procedure against a simulator of its own; prints the report, writes `output`."""
-    endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
+              segments: int = 40, umbmark_runs: int = 5, side: float = 2.0, seed: int = 1,
+              secure: str | None = None) -> Report:
+    """The whole procedure against a simulator of its own; prints the report, writes
+    `output`. `secure`: a secrets directory (the sim then admits only its roles)."""
+    endpoint = endpoint or f"{'tls' if secure else 'tcp'}/127.0.0.1:{free_port()}"
+    secure_args = ["--secure", secure] if secure else []
     # An open floor: nothing but the ground may touch the robot while it is measured.
     sim = ServiceProcess("sim", ["sim", "--listen", endpoint, "--lockstep", "--realtime-factor", "0",
-                                 "--world", "open", *sim_args], log_dir / "calibration-sim.log")
-    bus = Bus(open_session(build_config(connect=[endpoint])))
+                                 "--world", "open", *secure_args, *sim_args], log_dir / "calibration-sim.log")
+    bus = Bus(open_session(build_config(connect=[endpoint], secure=secure, role="calibrate")))
 
     def sim_alive() -> None:
         if not sim.alive():

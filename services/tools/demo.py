@@ -37,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
     options = mesh_options(args)
     if args.calibrate:
         path = options.run_dir / "calibration.toml"
-        calibrate(path, sim_args=options.sim_args, log_dir=options.run_dir)
+        calibrate(path, sim_args=options.sim_args, log_dir=options.run_dir, secure=options.secure)
         options.params = str(path)
     stop = threading.Event()
     for signum in (signal.SIGINT, signal.SIGTERM):

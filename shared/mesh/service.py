@@ -59,7 +59,7 @@ class ServiceContext:
             self.keys = Keys(args.robot)
         except ValueError as exc:
             raise ConfigError(str(exc)) from exc
-        self._config = config_from_args(args, hub=hub)
+        self._config = config_from_args(args, hub=hub, role=name)
         self._hub = hub
         self.stop = threading.Event()
         self.bus: Bus | None = None

@@ -4,6 +4,11 @@ Defaults give a local mesh that needs no router and no multicast: the simulator 
 "hub") listens on `tcp/127.0.0.1:7447`, every other peer connects there and listens on an
 ephemeral loopback port, and gossip scouting lets the peers find each other directly.
 Precedence: explicit flags > `--config FILE` > `ZENOH_CONFIG` > these defaults.
+
+`--secure DIR` (the secrets of `wheelmesh secure init DIR`) makes a secure mesh instead:
+mutual TLS with the role's own certificate, every service a client of the hub (the sim's
+router, or `wheelmesh router`), which enforces the access-control rules of
+shared/mesh/access_control.py on what each role may do.
 """
 
 from __future__ import annotations
@@ -18,7 +23,11 @@ import time
 
 import zenoh
 
+from shared.mesh.access_control import ROLES, access_control
+
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+DEFAULT_SECURE_ENDPOINT = "tls/127.0.0.1:7447"
+CA_CERTIFICATE = "ca.pem"
 EPHEMERAL_LOOPBACK = "tcp/127.0.0.1:0"
 MODES = ("peer", "client", "router")
 CLIENT_CONNECT_TIMEOUT_MS = 30_000
@@ -56,6 +65,11 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, *, mode_flag: bool = Tr
         "--multicast-scouting", action="store_true",
         help="turn multicast scouting on (it is off by default)",
     )
+    group.add_argument(
+        "--secure", metavar="DIR", default=None,
+        help="a secure mesh: mutual TLS with this role's certificate from DIR (`wheelmesh secure init DIR`), "
+             f"as a client of the hub, which enforces the access rules (default endpoint {DEFAULT_SECURE_ENDPOINT})",
+    )
 
 
 LINK_LEASE_MS = 3000
@@ -69,8 +83,14 @@ def build_config(
     config_file: str | None = None,
     multicast_scouting: bool = False,
     hub: bool = False,
+    secure: str | None = None,
+    role: str | None = None,
 ) -> zenoh.Config:
-    """A `zenoh.Config`. `hub=True` is the process the others connect to by default."""
+    """A `zenoh.Config`. `hub=True` is the process the others connect to by default;
+    `secure` a secrets directory, `role` whose certificate this session presents."""
+    if secure is not None:
+        return _secure_config(secure, role, mode=mode, connect=connect, listen=listen, config_file=config_file,
+                              multicast_scouting=multicast_scouting, hub=hub)
     config_file = config_file or os.environ.get("ZENOH_CONFIG") or None
     if config_file:
         try:
@@ -105,7 +125,7 @@ def build_config(
     return config
 
 
-def config_from_args(args: argparse.Namespace, *, hub: bool = False) -> zenoh.Config:
+def config_from_args(args: argparse.Namespace, *, hub: bool = False, role: str | None = None) -> zenoh.Config:
     return build_config(
         mode=args.mode,
         connect=args.connect,
@@ -113,7 +133,66 @@ def config_from_args(args: argparse.Namespace, *, hub: bool = False) -> zenoh.Co
         config_file=args.config,
         multicast_scouting=args.multicast_scouting,
         hub=hub,
+        secure=args.secure,
+        role=role,
     )
+
+
+def secure_settings(secrets: str, role: str, *, hub: bool, listen: list[str] | None = None,
+                    connect: list[str] | None = None) -> dict[str, object]:
+    """The Zenoh settings (by config path) of `role`'s session in a secure mesh. The hub
+    is a router listening on TLS and holding the access rules; everyone else a client."""
+    if role not in ROLES:
+        raise ZenohConfigError(f"--secure: no role {role!r} (roles: {', '.join(ROLES)})")
+    directory = os.path.abspath(secrets)
+    key, certificate = (os.path.join(directory, f"{role}.{ext}") for ext in ("key", "pem"))
+    settings: dict[str, object] = {
+        "mode": "router" if hub else "client",
+        "scouting/multicast/enabled": False,
+        "transport/link/tls/root_ca_certificate": os.path.join(directory, CA_CERTIFICATE),
+        "transport/link/tls/enable_mtls": True,  # the router checks every client's certificate too
+        "transport/link/tls/connect_private_key": key,
+        "transport/link/tls/connect_certificate": certificate,
+        "transport/link/tx/lease": LINK_LEASE_MS,
+    }
+    if hub:
+        settings |= {
+            "listen/endpoints": listen or [DEFAULT_SECURE_ENDPOINT],
+            "transport/link/tls/listen_private_key": key,
+            "transport/link/tls/listen_certificate": certificate,
+            "access_control": access_control(),
+        }
+        if connect:
+            settings["connect/endpoints"] = connect
+    else:
+        settings |= {"connect/endpoints": connect or [DEFAULT_SECURE_ENDPOINT],
+                     "connect/timeout_ms": CLIENT_CONNECT_TIMEOUT_MS}
+    return settings
+
+
+def _secure_config(secrets: str, role: str | None, *, mode: str | None, connect: list[str] | None,
+                   listen: list[str] | None, config_file: str | None, multicast_scouting: bool,
+                   hub: bool) -> zenoh.Config:
+    if config_file:
+        raise ZenohConfigError("--secure makes its own Zenoh configuration: it cannot go with --config")
+    if multicast_scouting or mode == "peer":
+        raise ZenohConfigError("--secure: every session is a client of the hub (peers would bypass its access rules)")
+    if listen and not hub:
+        raise ZenohConfigError("--secure: only the hub listens (its clients would be reachable past its rules)")
+    for endpoint in (connect or []) + (listen or []):
+        if not endpoint.startswith("tls/"):
+            raise ZenohConfigError(f"--secure: endpoint {endpoint!r} is not TLS (e.g. {DEFAULT_SECURE_ENDPOINT})")
+    # A hub told to connect (and not to listen) joins a router elsewhere: it is a client too.
+    hub = hub and not (connect and not listen)
+    settings = secure_settings(secrets, role or "", hub=hub, listen=listen, connect=connect)
+    for path in [v for k, v in settings.items() if k.startswith("transport/link/tls/") and isinstance(v, str)]:
+        if not os.path.isfile(path):
+            raise ZenohConfigError(f"--secure {secrets}: {os.path.basename(path)} is missing "
+                                   f"(create the secrets with `wheelmesh secure init {secrets}`)")
+    config = zenoh.Config()
+    for key, value in settings.items():
+        _insert(config, key, value)
+    return config
 
 
 def free_port() -> int:

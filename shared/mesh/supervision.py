@@ -34,7 +34,13 @@ from shared.contract.params import ParamsError, load_params
 from shared.core.goal_executor import MODES, OPEN_LOOP
 from shared.mesh.bus import Bus, RequestError
 from shared.mesh.service import ConfigError
-from shared.mesh.session import DEFAULT_ENDPOINT, build_config, open_session
+from shared.mesh.session import (
+    DEFAULT_ENDPOINT,
+    DEFAULT_SECURE_ENDPOINT,
+    ZenohConfigError,
+    build_config,
+    open_session,
+)
 
 log = logging.getLogger("wheelmesh.supervision")
 REPO = Path(__file__).resolve().parents[2]
@@ -126,12 +132,17 @@ class MeshOptions:
     sim_args: list[str] = field(default_factory=list)
     restarts: int = 0  # times each service is started again after it died (0: a death stops the mesh)
     viewer: str | None = None  # a Rerun viewer's URL the recorder streams to, SPAWN_VIEWER: start one
+    secure: str | None = None  # the secrets directory of a secure mesh (shared/mesh/session.py)
 
 
 def add_mesh_arguments(parser: argparse.ArgumentParser, *, realtime_default: float = 1.0) -> None:
     parser.add_argument("--robot", default=DEFAULT_ROBOT, help="robot name, the key prefix wheelmesh/<robot>/")
-    parser.add_argument("--endpoint", default=DEFAULT_ENDPOINT,
-                        help=f"where the simulator listens and the others connect (default {DEFAULT_ENDPOINT})")
+    parser.add_argument("--endpoint", default=None,
+                        help=f"where the simulator listens and the others connect (default {DEFAULT_ENDPOINT}; "
+                             f"with --secure {DEFAULT_SECURE_ENDPOINT})")
+    parser.add_argument("--secure", metavar="DIR", default=None,
+                        help="a secure mesh: mutual TLS with each service's own certificate from DIR and the sim's "
+                             "access rules (create DIR with `wheelmesh secure init DIR`)")
     parser.add_argument("--run-dir", type=Path, default=None,
                         help="where logs, markers, recording and summary go (default runs/<timestamp>/)")
     parser.add_argument("--params", metavar="FILE.toml|PRESET", default=None,
@@ -177,8 +188,14 @@ def mesh_options(args: argparse.Namespace) -> MeshOptions:
         raise ConfigError("--viewer shows what the recorder sends: it cannot go with --no-record")
     if args.viewer not in (None, SPAWN_VIEWER) and not VIEWER_URL.fullmatch(args.viewer):
         raise ConfigError(f"--viewer {args.viewer!r}: expected a URL like rerun+http://127.0.0.1:{VIEWER_PORT}/proxy")
+    endpoint = args.endpoint or (DEFAULT_SECURE_ENDPOINT if args.secure else DEFAULT_ENDPOINT)
+    if args.secure is not None:
+        try:  # a missing or incomplete DIR, a plain endpoint: one line now, not one per service
+            build_config(connect=[endpoint], secure=args.secure, role="mission")
+        except ZenohConfigError as exc:
+            raise ConfigError(str(exc)) from exc
     return MeshOptions(
-        robot=args.robot, endpoint=args.endpoint, run_dir=args.run_dir or new_run_dir(),
+        robot=args.robot, endpoint=endpoint, run_dir=args.run_dir or new_run_dir(), secure=args.secure,
         params=args.params, control_mode=args.control_mode, control_period=args.control_period,
         lockstep=args.pacing == "lockstep",
         realtime_factor=args.realtime_factor, record=not args.no_record, gui=args.gui,
@@ -239,7 +256,7 @@ class ServiceMesh:
         self._lock = threading.Lock()
 
     def _common(self) -> list[str]:
-        common = ["--robot", self.options.robot]
+        common = ["--robot", self.options.robot, *(["--secure", self.options.secure] if self.options.secure else [])]
         if self.options.log_level:
             common += ["--log-level", self.options.log_level]
         return common
@@ -271,7 +288,7 @@ class ServiceMesh:
                                                      for name, service in self.services.items()),
                  self.options.run_dir)
         # Our own session only after every child is spawned: never fork with a session open.
-        config = build_config(connect=[self.options.endpoint])
+        config = build_config(connect=[self.options.endpoint], secure=self.options.secure, role="mission")
         self.bus = Bus(open_session(config, stop=self.stop_event), stop=self.stop_event)
 
     def wait_ready(self, timeout: float = READY_TIMEOUT_S) -> SimInfo:
