@@ -6,6 +6,9 @@ COPY pyproject.toml uv.lock README.md ./
 COPY shared ./shared
 COPY services ./services
 RUN uv sync --frozen --no-dev
-ENV PATH="/app/.venv/bin:$PATH" PYTHONUNBUFFERED=1
+ENV PATH="/app/.venv/bin:$PATH" PYTHONUNBUFFERED=1 MPLCONFIGDIR=/tmp/matplotlib
+# The services run unprivileged, as uid 1000 (docker-compose.yml's `user:` is the same);
+# no account is needed for that, and nothing in the image is theirs to change.
+USER 1000:1000
 ENTRYPOINT ["wheelmesh"]
 CMD ["--help"]

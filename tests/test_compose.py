@@ -29,7 +29,10 @@ def interpolated(command: list[str], environment: dict[str, str] | None = None) 
     return [VARIABLE.sub(lambda m: environment.get(m.group(1), m.group(2)), arg) for arg in command]
 
 
-@pytest.mark.parametrize("name", sorted(SERVICES))
+WHEELMESH_SERVICES = sorted(name for name, service in SERVICES.items() if "entrypoint" not in service)
+
+
+@pytest.mark.parametrize("name", WHEELMESH_SERVICES)
 def test_every_compose_command_is_a_valid_wheelmesh_command(name):
     command = interpolated(SERVICES[name]["command"])
     args = build_parser(command[0]).parse_args(command)  # exits (fails the test) on a bad flag
@@ -37,13 +40,20 @@ def test_every_compose_command_is_a_valid_wheelmesh_command(name):
 
 
 def test_compose_has_a_router_every_service_and_a_one_shot_mission_of_settable_laps():
-    assert {"router", "sim", "odometry", "controller", "markers", "recorder", "mission"} <= SERVICES.keys()
+    assert {"secrets", "router", "sim", "odometry", "controller", "markers", "recorder", "mission"} <= SERVICES.keys()
     assert SERVICES["mission"]["restart"] == "no"
     for name, service in SERVICES.items():
         assert service.get("init") is True, name
+    for name in WHEELMESH_SERVICES:  # secure by default, unprivileged, the secrets read-only
+        service, command = SERVICES[name], SERVICES[name]["command"]
+        assert command[command.index("--secure"):][:2] == ["--secure", "/secrets"], name
+        assert service["user"] == "1000:1000" and "./secrets:/secrets:ro" in service["volumes"], name
+        assert "./runs:/app/runs" in service["volumes"]
         if name != "router":
-            assert service["command"][service["command"].index("--zenoh-mode"):][:2] == ["--zenoh-mode", "client"]
-            assert "./runs:/app/runs" in service["volumes"]
+            assert command[command.index("--zenoh-mode"):][:2] == ["--zenoh-mode", "client"]
+            assert command[command.index("--connect"):][:2] == ["--connect", "tls/router:7447"]
+    assert SERVICES["router"]["ports"] == ["127.0.0.1:7447:7447"]  # the host's loopback only
+    assert "wheelmesh secure init /secrets" in SERVICES["secrets"]["command"][0]
     mission = SERVICES["mission"]["command"]
     assert interpolated(mission)[mission.index("--laps") + 1] == "10"
     assert interpolated(mission, {"WHEELMESH_LAPS": "3"})[mission.index("--laps") + 1] == "3"
@@ -70,7 +80,12 @@ def test_docker_compose_up_runs_one_lap_and_everything_stops_cleanly(tmp_path_fa
         figures["base image s"] = time.monotonic() - start
         compose = compose_command(engine)
         try:
-            start = time.monotonic()  # the README's one-lap command
+            start = time.monotonic()  # the README's commands: the secrets once, then one lap
+            secrets = engine.run(*compose, "run", "--rm", "secrets", cwd=project, timeout=900)
+            assert secrets.returncode == 0, (secrets.stdout + secrets.stderr)[-4000:]
+            assert (project / "secrets" / "mission.key").exists()
+            figures["secrets s"] = time.monotonic() - start
+            start = time.monotonic()
             up = engine.run(*compose, "up", "--build", "--exit-code-from", "mission", cwd=project, timeout=900,
                             env={"WHEELMESH_LAPS": "1"})
             figures["up --build s"] = time.monotonic() - start
@@ -95,7 +110,7 @@ def test_docker_compose_up_runs_one_lap_and_everything_stops_cleanly(tmp_path_fa
 
 def test_the_readme_runs_the_commands_this_test_runs():
     readme = (REPO / "README.md").read_text()
-    for command in ("docker compose up --build --exit-code-from mission",
+    for command in ("docker compose run --rm secrets", "docker compose up --build --exit-code-from mission",
                     "WHEELMESH_LAPS=1 docker compose up --build --exit-code-from mission",
                     "docker-compose up --build --exit-code-from mission", "docker compose down"):
         assert command in readme, command

@@ -14,6 +14,8 @@
    (Euler on wheel velocities sampled by a 20 Hz timer) against ours (exact arc on
    encoder positions).
 4. Cost growth: mesh wall time against the number of laps, with the slope of a linear fit.
+5. Security's cost: the same laps on a plain mesh and on a secure one (`--secure`: mutual
+   TLS, every service a client of the sim's router, the access rules checked there).
 Prints a table and writes bench.json. Not part of the tests: figures, not pass/fail.
 """
 
@@ -38,6 +40,7 @@ import zenoh
 
 from services.tools.boxes_mission import BoxesMission
 from shared.contract.messages import JointStates, StateBatch
+from shared.contract.summary import MissionSummary
 from shared.core.goal_executor import CLOSED_LOOP, OPEN_LOOP
 from shared.mesh.bus import Bus
 from shared.mesh.service import ConfigError
@@ -54,6 +57,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--closed-loop-laps", default="1,10", help="lap counts for the closed-loop overhead runs")
     parser.add_argument("--messages", type=int, default=20000, help="messages per throughput run")
     parser.add_argument("--pings", type=int, default=2000, help="round trips per latency run")
+    parser.add_argument("--secure-laps", type=int, default=1, help="laps of the secure-against-plain comparison")
+    parser.add_argument("--secure", metavar="DIR", type=Path, default=None,
+                        help="the secrets of its secure mesh (`wheelmesh secure init DIR`; default: new ones)")
     parser.add_argument("--output", type=Path, default=Path("bench.json"))
 
 
@@ -63,8 +69,10 @@ def run(args: argparse.Namespace) -> int:
         closed_laps = [int(v) for v in args.closed_loop_laps.split(",") if v]
     except ValueError as exc:
         raise ConfigError(f"--laps and --closed-loop-laps take comma-separated integers: {exc}") from exc
-    if any(n < 1 for n in laps + closed_laps) or args.messages < 100 or args.pings < 10:
+    if any(n < 1 for n in [*laps, *closed_laps, args.secure_laps]) or args.messages < 100 or args.pings < 10:
         raise ConfigError("laps must be positive, --messages >= 100, --pings >= 10")
+    if args.secure is not None and not (args.secure / "ca.pem").is_file():
+        raise ConfigError(f"--secure {args.secure}: no secrets there (create them with `wheelmesh secure init`)")
     results: dict = {"machine": machine()}
     print(f"machine: {results['machine']['cpu']}, {results['machine']['cores']} cores", flush=True)
     results["messaging"] = messaging(args.messages, args.pings)
@@ -76,6 +84,8 @@ def run(args: argparse.Namespace) -> int:
     print_growth(results["growth"])
     results["odometry"] = odometry_accuracy(max(10, max(laps)))
     print_odometry(results["odometry"])
+    results["secure"] = secure_against_plain(args.secure_laps, args.secure)
+    print_secure(results["secure"])
     args.output.write_text(json.dumps(results, indent=2) + "\n")
     print(f"\nwrote {args.output}")
     return 0
@@ -96,10 +106,13 @@ def machine() -> dict:
 # -- 1 and 4: the mesh against the bare loop -------------------------------------------------
 
 
-def mesh_against_bare(mode: str, laps: int) -> dict:
+def _mission_on_a_mesh(laps: int, mode: str = OPEN_LOOP, secure: str | None = None) -> tuple[MissionSummary, dict]:
+    """Every service started, the laps driven, everything stopped: the summary and the CPU
+    seconds each service used for the mission."""
     run_dir = Path(tempfile.mkdtemp(prefix="wheelmesh-bench-"))
-    options = MeshOptions(endpoint=f"tcp/127.0.0.1:{free_port()}", run_dir=run_dir, realtime_factor=0.0,
-                          control_mode=mode, control_period=CLOSED_LOOP_PERIOD if mode == CLOSED_LOOP else None)
+    options = MeshOptions(endpoint=f"{'tls' if secure else 'tcp'}/127.0.0.1:{free_port()}", run_dir=run_dir,
+                          realtime_factor=0.0, control_mode=mode, secure=secure,
+                          control_period=CLOSED_LOOP_PERIOD if mode == CLOSED_LOOP else None)
     mesh = ServiceMesh(options)
     mesh.start()
     try:
@@ -113,6 +126,11 @@ def mesh_against_bare(mode: str, laps: int) -> dict:
     finally:
         mesh.stop()
     shutil.rmtree(run_dir, ignore_errors=True)
+    return summary, cpu
+
+
+def mesh_against_bare(mode: str, laps: int) -> dict:
+    summary, cpu = _mission_on_a_mesh(laps, mode)
     ticks = round(summary.sim_time_s * CONTROL_HZ)
     bare_s = bare_loop("overhead", f"--laps={laps}", f"--control-hz={CONTROL_HZ}", f"--ticks={ticks}",
                        f"--mode={mode}", f"--control-period={CLOSED_LOOP_PERIOD}")["wall_s"]
@@ -125,6 +143,42 @@ def mesh_against_bare(mode: str, laps: int) -> dict:
                        "odom_error_m": summary.closure.odom_error_m}}
     print(f"  {mode} {laps} lap(s): mesh {row['mesh_wall_s']:.1f} s, bare {bare_s:.1f} s", flush=True)
     return row
+
+
+def secure_against_plain(laps: int, secrets: Path | None = None) -> dict:
+    """The same laps on a plain mesh and on a secure one (mutual TLS, every service a
+    client of the sim's router, the access rules checked there), one after the other;
+    with the secrets in `secrets`, else with new ones made for the run."""
+    made = secrets is None
+    if made:
+        secrets = Path(tempfile.mkdtemp(prefix="wheelmesh-bench-secrets-"))
+        init = subprocess.run([sys.executable, "-m", "services.cli", "secure", "init", str(secrets), "--force"],
+                              capture_output=True, text=True, timeout=120)
+        if init.returncode != 0:
+            raise RuntimeError(f"wheelmesh secure init: {init.stderr.strip()}")
+    rows = {}
+    try:
+        for name, secure in (("plain", None), ("secure", str(secrets))):
+            summary, cpu = _mission_on_a_mesh(laps, secure=secure)
+            ticks = round(summary.sim_time_s * CONTROL_HZ)
+            rows[name] = {"wall_s": summary.wall_time_s, "ticks": ticks,
+                          "cpu_us_per_tick": {service: used / ticks * 1e6 for service, used in cpu.items()},
+                          "final": {frame: msgspec.to_builtins(getattr(summary.final, frame))
+                                    for frame in ("true", "odom")}}  # (its stamp depends on the start)
+            print(f"  {name} {laps} lap(s): {summary.wall_time_s:.1f} s", flush=True)
+    finally:
+        if made:
+            shutil.rmtree(secrets, ignore_errors=True)
+    return {"laps": laps, **rows, "ratio": rows["secure"]["wall_s"] / rows["plain"]["wall_s"],
+            "same_final_poses": rows["secure"]["final"] == rows["plain"]["final"]}
+
+
+def print_secure(s: dict) -> None:
+    print(f"\nsecure mesh (mutual TLS, access rules at the router) against the plain one, {s['laps']} lap(s)")
+    for name in ("plain", "secure"):
+        cpu = ", ".join(f"{service} {us:.0f}" for service, us in s[name]["cpu_us_per_tick"].items())
+        print(f"  {name:<7}{s[name]['wall_s']:>7.1f} s   cpu us/tick: {cpu}")
+    print(f"  ratio {s['ratio']:.2f}x; final poses identical: {'yes' if s['same_final_poses'] else 'NO'}")
 
 
 def bare_loop(*args: str) -> dict:
