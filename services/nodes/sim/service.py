@@ -11,6 +11,9 @@ scheduled for that stamp, else the latest `cmd/wheels`. Pacing:
   promise (`@lockstep/horizon/<name>`, shared/core/barrier.py) and waits only there; a
   real-time factor then caps the pace (`--lockstep --realtime-factor 0` runs as fast as
   the participants' promises allow).
+How imperfect the robot is (`--realism ideal|lab|rough|FILE.toml`, services/nodes/sim/
+realism.py): encoder counts, non-systematic slip in what the encoders report, motor rate
+noise; seeded, restarted with every fresh physics world. The truth stays exact.
 All PyBullet calls and all query answers happen on this one thread.
 """
 
@@ -23,7 +26,10 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import msgspec
+
 from services.nodes.sim.physics import Physics
+from services.nodes.sim.realism import Imperfections
 from services.nodes.sim.robot import TrueRobot
 from shared.contract.course import COURSE_CORNERS, DEFAULT_WORLD, WORLDS
 from shared.contract.keys import Keys
@@ -42,6 +48,7 @@ from shared.contract.messages import (
     reset_pose_problem,
 )
 from shared.contract.params import NOMINAL_RADIUS, NOMINAL_SEPARATION
+from shared.contract.realism import PRESETS, Realism, load_realism
 from shared.core.barrier import CommandSchedule, LockstepBarrier
 from shared.core.kinematics import wrap_angle
 from shared.core.limits import WheelLimits
@@ -168,6 +175,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help="rad/s: every command is clamped to it (nan: no limit)")
     sim.add_argument("--max-wheel-acceleration", type=float, default=WheelLimits.max_acceleration,
                      help="rad/s^2 (default nan: no limit)")
+    noise = parser.add_argument_group("how imperfect the robot is (seeded; the truth stays exact)")
+    noise.add_argument("--realism", default="ideal", metavar="PRESET|FILE.toml",
+                       help=f"a preset ({', '.join(PRESETS)}; default ideal) or a TOML file of the fields below")
+    noise.add_argument("--encoder-counts", type=int, default=None, help="per wheel revolution (0: exact)")
+    noise.add_argument("--slip", type=float, default=None,
+                       help="m^2 per m: variance of a wheel's measured travel per metre rolled")
+    noise.add_argument("--motor-noise", type=float, default=None, help="relative std of a motor's rate, per tick")
+    noise.add_argument("--noise-seed", type=int, default=None, help="seed of the random streams")
     truth = parser.add_argument_group("the robot's true geometry (never read by the estimators)")
     truth.add_argument("--true-radius-left", type=float, default=NOMINAL_RADIUS, help="m")
     truth.add_argument("--true-radius-right", type=float, default=NOMINAL_RADIUS, help="m")
@@ -191,6 +206,7 @@ def run(args: argparse.Namespace) -> int:
         limits.validate()
     except ValueError as exc:
         raise ConfigError(str(exc)) from exc
+    realism = realism_from_args(args)
     with ServiceContext(args, "sim", hub=True) as ctx:
         running = ctx.bus.tokens(ctx.keys.sims)
         if running:
@@ -198,7 +214,7 @@ def run(args: argparse.Namespace) -> int:
                               "give this one another --robot")
         simulator = Simulator(ctx.bus, ctx.keys, ctx.stop, pacing,
                               lambda: Physics(robot, physics_hz=pacing.physics_hz, gui=args.gui, world=args.world),
-                              world=args.world, limits=limits)
+                              world=args.world, limits=limits, realism=realism)
         try:
             simulator.run()
         except (LockstepStalled, SecondSimulator) as exc:
@@ -209,10 +225,24 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def realism_from_args(args: argparse.Namespace) -> Realism:
+    """The preset or file of `--realism`, with the fields its own flags give."""
+    try:
+        realism = load_realism(args.realism)
+        changes = {field: value for field, value in (
+            ("encoder_counts", args.encoder_counts), ("slip", args.slip), ("motor_noise", args.motor_noise),
+            ("seed", args.noise_seed)) if value is not None}
+        realism = msgspec.structs.replace(realism, **changes)
+        realism.validate()
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from exc
+    return realism
+
+
 class Simulator(Node):
     def __init__(self, bus: Bus, keys: Keys, stop: threading.Event, pacing: Pacing,
                  new_physics: Callable[[], Physics], *, world: str = DEFAULT_WORLD,
-                 limits: WheelLimits | None = None):
+                 limits: WheelLimits | None = None, realism: Realism | None = None):
         super().__init__("sim", bus, keys, stop)
         self.pacing = pacing
         self.timebase = pacing.timebase
@@ -220,7 +250,9 @@ class Simulator(Node):
         self.world = world
         self.new_physics = new_physics
         self.physics = new_physics()
-        self.joint_names = list(self.physics.robot.joints)
+        robot = self.physics.robot
+        self.imperfections = Imperfections(realism or Realism(), (robot.radius_left, robot.radius_right))
+        self.joint_names = list(robot.joints)
         self.command_timeout_ns = int(pacing.command_timeout_s * 1e9)
 
         self.epoch = time.time_ns()  # this run of the sim (see StateBatch.epoch)
@@ -415,13 +447,14 @@ class Simulator(Node):
             self.command = command = WheelCommand(left=0.0, right=0.0)
         self.applied = self.limits.apply(self.applied, (command.left, command.right),
                                          self.timebase.steps_per_tick / self.pacing.physics_hz)
-        self.physics.set_wheel_rates(*self.applied)
+        self.physics.set_wheel_rates(*self.imperfections.track(*self.applied))
 
     # -- outputs -----------------------------------------------------------------------
 
     def record(self) -> None:
         """The state at the current tick as a row of the next batch."""
-        positions, velocities = self.physics.wheel_states()
+        true_positions, velocities = self.physics.wheel_states()
+        positions = self.imperfections.measure(true_positions)  # what the encoders report
         x, y, theta, v, omega = self.physics.pose()
         self.newest = (self.stamp_ns, self.tick, positions, velocities, (x, y, wrap_angle(theta), v, omega),
                        self.applied, self.physics.contacts())
@@ -477,6 +510,7 @@ class Simulator(Node):
             # Its encoders restart at zero, bit for bit: reset the odometry with it.
             self.physics.close()
             self.physics = self.new_physics()
+            self.imperfections.restart()
         self.physics.place(request.x, request.y, request.theta)
         self.command = WheelCommand(left=0.0, right=0.0)
         self.applied = (0.0, 0.0)  # placed at rest
