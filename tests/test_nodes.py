@@ -12,7 +12,7 @@ import pytest
 
 from services.nodes.controller import OPEN_LOOP_LOOKAHEAD_TICKS, ControllerService
 from services.nodes.markers import MarkerService
-from services.nodes.odometry import OdometryService
+from services.nodes.odometry import Checkpoint, OdometryService
 from services.nodes.sim.physics import Physics
 from services.nodes.sim.robot import TrueRobot
 from services.nodes.sim.service import Pacing, Simulator
@@ -199,6 +199,29 @@ def test_odometry_answers_each_batch_with_its_rows_and_resets_from_a_stamp_on(bu
     out = bus.last(KEYS.odom_batch)
     assert out.stamp_ns == [stamp(4), stamp(5)]
     assert (out.x[-1], out.y[-1]) == pytest.approx((1.0 + 0.05 * 0.8775825619, 2.0 + 0.05 * 0.4794255386))
+
+
+def test_odometry_publishes_its_propagated_covariance_and_keeps_it_across_a_restart(bus, tmp_path):
+    params = RobotParams(k_left=1e-6, k_right=1e-6)
+    checkpoint = tmp_path / "odometry.checkpoint"
+    node = OdometryService(bus, KEYS, threading.Event(), params, checkpoint_path=checkpoint)
+    bus.put(KEYS.state, state([0, 1, 2, 3], wheels=[(0.0, 0.0), (2.0, 2.0), (4.0, 4.0), (6.0, 6.0)]))
+    node.handle_pending()
+    out = bus.last(KEYS.odom_batch)
+    assert len(out.pose_covariance) == 4 and out.pose_covariance[0] == (0.0,) * 6  # the baseline: certain
+    xx, xy, xt, yy, yt, tt = out.pose_covariance[-1]
+    assert tt == pytest.approx(2 * 1e-6 * 0.3 / params.separation**2)  # 0.3 m straight: 2 k L / b^2
+    assert xx == pytest.approx(1e-6 * 0.3 / 2) and yy > 0.0 and yt > 0.0
+    odom = bus.last(KEYS.odom)
+    assert odom.pose_covariance[0] == xx and odom.pose_covariance[35] == tt and odom.pose_covariance[5] == xt
+    assert odom.twist_covariance[0] > 0.0 and len(odom.twist_covariance) == 36
+    node.on_stop()  # writes the checkpoint
+    restarted = OdometryService(FakeBus(), KEYS, threading.Event(), params,
+                                resume=msgspec.json.decode(checkpoint.read_bytes(), type=Checkpoint))
+    assert restarted.odometry.covariance.pose == list(out.pose_covariance[-1])
+    reset = bus.query(KEYS.odom_reset, ResetRequest(after_stamp_ns=stamp(3)))
+    node.handle_pending()
+    assert reset.answer(Odometry).pose_covariance == [0.0] * 36  # a reset pose is certain
 
 
 def test_odometry_counts_and_skips_bad_rows(bus):

@@ -44,6 +44,7 @@ from shared.contract.messages import (
     yaw_to_quaternion,
 )
 from shared.contract.params import ParamsError, RobotParams, load_params
+from shared.core.covariance import pose_covariance_6x6, twist_covariance_6x6
 from shared.core.kinematics import ArcOdometry, ArcState
 from shared.mesh.batch_history import BatchHistory, fetch_history
 from shared.mesh.bus import BadRequest, Bus, RequestError
@@ -66,6 +67,7 @@ class Checkpoint(msgspec.Struct):
     omega: float
     distance: float
     baseline: tuple[int, float, float] | None  # stamp_ns, left, right encoder positions (rad)
+    covariance: tuple[float, ...] = ()  # the pose covariance's entries (PoseCovariance.pose)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -104,7 +106,8 @@ class OdometryService(Node):
     def __init__(self, bus: Bus, keys: Keys, stop: threading.Event, params: RobotParams, *,
                  checkpoint_path: Path | None = None, resume: Checkpoint | None = None):
         super().__init__("odometry", bus, keys, stop)
-        self.odometry = ArcOdometry(params.geometry)
+        self.odometry = ArcOdometry(params.geometry, k_left=params.k_left, k_right=params.k_right)
+        self.uncertain = params.k_left > 0.0 or params.k_right > 0.0  # a covariance is propagated
         self.latest: Odometry | None = None
         self.last_stamp_ns = -1  # the newest row integrated (or skipped by a reset)
         self.last_tick: int | None = None
@@ -123,11 +126,12 @@ class OdometryService(Node):
         self.serve(keys.odom_history, HistoryRequest, self.history.answer)
         self.serve_stats()
         g = params.geometry
-        self.log.info("geometry: radius_left %.5f m, radius_right %.5f m, separation %.5f m (%s)",
-                      g.radius_left, g.radius_right, g.separation, params.method)
+        self.log.info("geometry: radius_left %.5f m, radius_right %.5f m, separation %.5f m (%s); "
+                      "k_left %.3g m, k_right %.3g m", g.radius_left, g.radius_right, g.separation, params.method,
+                      params.k_left, params.k_right)
 
     def _resume(self, c: Checkpoint) -> None:
-        self.odometry.restore(ArcState(c.x, c.y, c.theta, c.v, c.omega, c.distance, c.baseline))
+        self.odometry.restore(ArcState(c.x, c.y, c.theta, c.v, c.omega, c.distance, c.baseline, c.covariance))
         self.epoch, self.last_stamp_ns, self.last_tick = c.epoch, c.last_stamp_ns, c.last_tick
         self.log.info("resumed from the checkpoint at sim time %.3f s (tick %d): (%.4f, %.4f, %.4f), %.3f m",
                       c.last_stamp_ns * 1e-9, c.last_tick, c.x, c.y, self.odometry.heading, c.distance)
@@ -182,6 +186,8 @@ class OdometryService(Node):
             for column, value in ((out.stamp_ns, stamp), (out.x, o.x), (out.y, o.y), (out.theta, o.heading),
                                   (out.v, o.v), (out.omega, o.omega), (out.distance, o.distance)):
                 column.append(value)
+            if self.uncertain:
+                out.pose_covariance.append(tuple(o.covariance.pose))
         if not out.stamp_ns:
             return None
         self.history.add(out, self.batch_pub.put(out))
@@ -201,7 +207,7 @@ class OdometryService(Node):
         state = self.odometry.snapshot()
         checkpoint = Checkpoint(epoch=self.epoch, last_stamp_ns=self.last_stamp_ns, last_tick=self.last_tick or 0,
                                 x=state.x, y=state.y, theta=state.theta, v=state.v, omega=state.omega,
-                                distance=state.distance, baseline=state.baseline)
+                                distance=state.distance, baseline=state.baseline, covariance=state.covariance)
         # Written aside and renamed: a reader (a restart after SIGKILL) sees the old or the new file whole.
         temporary = self.checkpoint_path.with_name(self.checkpoint_path.name + ".tmp")
         temporary.write_bytes(msgspec.json.encode(checkpoint))
@@ -217,6 +223,8 @@ class OdometryService(Node):
         self.latest = Odometry(
             stamp_ns=stamp_ns, x=o.x, y=o.y, theta=o.heading, quaternion=quaternion,
             v=o.v, omega=o.omega, distance=o.distance,
+            pose_covariance=pose_covariance_6x6(o.covariance.pose),
+            twist_covariance=twist_covariance_6x6(o.covariance.twist),
         )
         self.odom_pub.put(self.latest)
         self.tf_pub.put(Transform(

@@ -14,6 +14,8 @@
    (Euler on wheel velocities sampled by a 20 Hz timer) against ours (exact arc on
    encoder positions).
 4. Cost growth: mesh wall time against the number of laps, with the slope of a linear fit.
+6. Odometry consistency: seeded laps of a noisy robot (the `lab` preset), the normalised
+   estimation error squared of the final pose against the propagated covariance.
 5. Security's cost: the same laps on a plain mesh and on a secure one (`--secure`: mutual
    TLS, every service a client of the sim's router, the access rules checked there).
 Prints a table and writes bench.json. Not part of the tests: figures, not pass/fail.
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import queue
@@ -32,6 +35,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import msgspec
@@ -39,9 +43,11 @@ import numpy as np
 import zenoh
 
 from services.tools.boxes_mission import BoxesMission
-from shared.contract.messages import JointStates, StateBatch
+from shared.contract.messages import JointStates, OdometryBatch, StateBatch
+from shared.contract.realism import PRESETS as PRESETS_REALISM
 from shared.contract.summary import MissionSummary
 from shared.core.goal_executor import CLOSED_LOOP, OPEN_LOOP
+from shared.mesh.batch_history import fetch_history
 from shared.mesh.bus import Bus
 from shared.mesh.service import ConfigError
 from shared.mesh.session import build_config, free_port, open_session
@@ -57,6 +63,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--closed-loop-laps", default="1,10", help="lap counts for the closed-loop overhead runs")
     parser.add_argument("--messages", type=int, default=20000, help="messages per throughput run")
     parser.add_argument("--pings", type=int, default=2000, help="round trips per latency run")
+    parser.add_argument("--consistency-runs", type=int, default=30,
+                        help="seeded lab-preset laps for the odometry's consistency (NEES)")
     parser.add_argument("--secure-laps", type=int, default=1, help="laps of the secure-against-plain comparison")
     parser.add_argument("--secure", metavar="DIR", type=Path, default=None,
                         help="the secrets of its secure mesh (`wheelmesh secure init DIR`; default: new ones)")
@@ -69,7 +77,8 @@ def run(args: argparse.Namespace) -> int:
         closed_laps = [int(v) for v in args.closed_loop_laps.split(",") if v]
     except ValueError as exc:
         raise ConfigError(f"--laps and --closed-loop-laps take comma-separated integers: {exc}") from exc
-    if any(n < 1 for n in [*laps, *closed_laps, args.secure_laps]) or args.messages < 100 or args.pings < 10:
+    counts = [*laps, *closed_laps, args.secure_laps, args.consistency_runs]
+    if any(n < 1 for n in counts) or args.messages < 100 or args.pings < 10:
         raise ConfigError("laps must be positive, --messages >= 100, --pings >= 10")
     if args.secure is not None and not (args.secure / "ca.pem").is_file():
         raise ConfigError(f"--secure {args.secure}: no secrets there (create them with `wheelmesh secure init`)")
@@ -86,6 +95,8 @@ def run(args: argparse.Namespace) -> int:
     print_odometry(results["odometry"])
     results["secure"] = secure_against_plain(args.secure_laps, args.secure)
     print_secure(results["secure"])
+    results["consistency"] = odometry_consistency(args.consistency_runs)
+    print_consistency(results["consistency"])
     args.output.write_text(json.dumps(results, indent=2) + "\n")
     print(f"\nwrote {args.output}")
     return 0
@@ -106,12 +117,17 @@ def machine() -> dict:
 # -- 1 and 4: the mesh against the bare loop -------------------------------------------------
 
 
-def _mission_on_a_mesh(laps: int, mode: str = OPEN_LOOP, secure: str | None = None) -> tuple[MissionSummary, dict]:
-    """Every service started, the laps driven, everything stopped: the summary and the CPU
-    seconds each service used for the mission."""
+def _mission_on_a_mesh(laps: int, mode: str = OPEN_LOOP, secure: str | None = None, *, record: bool = True,
+                       sim_args: tuple[str, ...] = (), params: str | None = None,
+                       then: Callable[[ServiceMesh, MissionSummary], object] | None = None,
+                       ) -> tuple[MissionSummary, dict, object]:
+    """Every service started, the laps driven, `then(mesh, summary)` asked before
+    everything stops: the summary, the CPU seconds each service used for the mission, and
+    what `then` returned."""
     run_dir = Path(tempfile.mkdtemp(prefix="wheelmesh-bench-"))
     options = MeshOptions(endpoint=f"{'tls' if secure else 'tcp'}/127.0.0.1:{free_port()}", run_dir=run_dir,
-                          realtime_factor=0.0, control_mode=mode, secure=secure,
+                          realtime_factor=0.0, control_mode=mode, secure=secure, record=record,
+                          sim_args=list(sim_args), params=params,
                           control_period=CLOSED_LOOP_PERIOD if mode == CLOSED_LOOP else None)
     mesh = ServiceMesh(options)
     mesh.start()
@@ -121,16 +137,17 @@ def _mission_on_a_mesh(laps: int, mode: str = OPEN_LOOP, secure: str | None = No
         cpu_before = mesh.cpu_seconds()
         summary = BoxesMission(mesh.bus, mesh.keys, progress=lambda _line: None).run(laps)
         cpu = {name: used - cpu_before.get(name, 0.0) for name, used in mesh.cpu_seconds().items()}
+        asked = then(mesh, summary) if then is not None else None
         if mesh.died is not None:
             raise mesh.died  # its log stays in run_dir
     finally:
         mesh.stop()
     shutil.rmtree(run_dir, ignore_errors=True)
-    return summary, cpu
+    return summary, cpu, asked
 
 
 def mesh_against_bare(mode: str, laps: int) -> dict:
-    summary, cpu = _mission_on_a_mesh(laps, mode)
+    summary, cpu, _ = _mission_on_a_mesh(laps, mode)
     ticks = round(summary.sim_time_s * CONTROL_HZ)
     bare_s = bare_loop("overhead", f"--laps={laps}", f"--control-hz={CONTROL_HZ}", f"--ticks={ticks}",
                        f"--mode={mode}", f"--control-period={CLOSED_LOOP_PERIOD}")["wall_s"]
@@ -159,7 +176,7 @@ def secure_against_plain(laps: int, secrets: Path | None = None) -> dict:
     rows = {}
     try:
         for name, secure in (("plain", None), ("secure", str(secrets))):
-            summary, cpu = _mission_on_a_mesh(laps, secure=secure)
+            summary, cpu, _ = _mission_on_a_mesh(laps, secure=secure)
             ticks = round(summary.sim_time_s * CONTROL_HZ)
             rows[name] = {"wall_s": summary.wall_time_s, "ticks": ticks,
                           "cpu_us_per_tick": {service: used / ticks * 1e6 for service, used in cpu.items()},
@@ -171,6 +188,59 @@ def secure_against_plain(laps: int, secrets: Path | None = None) -> dict:
             shutil.rmtree(secrets, ignore_errors=True)
     return {"laps": laps, **rows, "ratio": rows["secure"]["wall_s"] / rows["plain"]["wall_s"],
             "same_final_poses": rows["secure"]["final"] == rows["plain"]["final"]}
+
+
+def odometry_consistency(runs: int, laps: int = 1, preset: str = "lab") -> dict:
+    """Does the odometry know its own uncertainty? `runs` seeded laps of a robot with the
+    `preset`'s noise, the odometry told the preset's slip as k_left = k_right; at the
+    mission's end the error e = odometry - truth against the propagated covariance P:
+    NEES = e^T P^-1 e, whose mean over the runs lies in the 95 % chi-square band if the
+    covariance is consistent (Bar-Shalom, Li & Kirubarajan, 5.4)."""
+    realism = PRESETS_REALISM[preset]
+    params = Path(tempfile.mkdtemp(prefix="wheelmesh-bench-params-")) / "params.toml"
+    params.write_text(f"k_left = {realism.slip!r}\nk_right = {realism.slip!r}\nmethod = \"{preset} preset slip\"\n")
+
+    def covariance_at_end(mesh: ServiceMesh, summary: MissionSummary) -> list[float]:
+        end = summary.final.stamp_ns
+        rows = fetch_history(mesh.bus, mesh.keys.odom_history, OdometryBatch, end - 1, end + 1)
+        return list(rows[0].pose_covariance[0])
+
+    full, position = [], []
+    for seed in range(runs):
+        summary, _, entries = _mission_on_a_mesh(laps, record=False, params=str(params),
+                                                 sim_args=(f"--realism={preset}", f"--noise-seed={seed}"),
+                                                 then=covariance_at_end)
+        odom, true = summary.final.odom, summary.final.true
+        error = np.array([odom.x - true.x, odom.y - true.y, math.remainder(odom.theta - true.theta, 2 * math.pi)])
+        xx, xy, xt, yy, yt, tt = entries
+        covariance = np.array([[xx, xy, xt], [xy, yy, yt], [xt, yt, tt]])
+        full.append(float(error @ np.linalg.solve(covariance, error)))
+        position.append(float(error[:2] @ np.linalg.solve(covariance[:2, :2], error[:2])))
+        print(f"  seed {seed}: error ({error[0] * 1000:+.2f}, {error[1] * 1000:+.2f}) mm, "
+              f"{math.degrees(error[2]):+.3f} deg; NEES {full[-1]:.2f}", flush=True)
+    shutil.rmtree(params.parent, ignore_errors=True)
+    return {"runs": runs, "laps": laps, "preset": preset, "nees": full, "nees_position": position,
+            "mean_nees": statistics.fmean(full), "band_3dof": chi2_mean_band(3, runs),
+            "mean_nees_position": statistics.fmean(position), "band_2dof": chi2_mean_band(2, runs)}
+
+
+def chi2_mean_band(dof: int, runs: int, z: float = 1.959964) -> tuple[float, float]:
+    """The 95 % band of the mean of `runs` chi-square(`dof`) values: chi-square(dof * runs)
+    / runs, its quantiles by Wilson and Hilferty's cube-root approximation."""
+    k = dof * runs
+
+    def quantile(sign: float) -> float:
+        return k * (1 - 2 / (9 * k) + sign * z * math.sqrt(2 / (9 * k))) ** 3 / runs
+
+    return quantile(-1.0), quantile(1.0)
+
+
+def print_consistency(c: dict) -> None:
+    low, high = c["band_3dof"]
+    plow, phigh = c["band_2dof"]
+    print(f"\nodometry consistency over {c['runs']} seeded {c['laps']}-lap runs ({c['preset']} preset): mean NEES "
+          f"{c['mean_nees']:.2f} (95 % band {low:.2f}-{high:.2f}, 3 dof: x, y, theta); position only "
+          f"{c['mean_nees_position']:.2f} ({plow:.2f}-{phigh:.2f})")
 
 
 def print_secure(s: dict) -> None:

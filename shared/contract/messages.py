@@ -15,6 +15,8 @@ from typing import Annotated
 
 import msgspec
 
+from shared.core.covariance import pose_covariance_6x6
+
 # At most 2^63 - 1 (292 years of sim time): every receiver can hold a stamp in an int64.
 StampNs = Annotated[int, msgspec.Meta(ge=0, le=2**63 - 1, description="sim time, integer nanoseconds")]
 
@@ -106,6 +108,11 @@ class Odometry(Message):
     distance: float = 0.0  # path length integrated since the last reset, m
     frame_id: str = ODOM_FRAME
     child_frame_id: str = BASE_FRAME
+    # nav_msgs/Odometry's layout: 36 row-major entries over (x, y, z, roll, pitch, yaw) and
+    # over (vx, vy, vz, wx, wy, wz); the planar robot leaves z, roll, pitch at zero. All
+    # zero when the odometry's k_left = k_right = 0 (an ideal robot: no uncertainty modelled).
+    pose_covariance: list[float] = []
+    twist_covariance: list[float] = []
 
 
 class OdometryBatch(Message):
@@ -118,6 +125,9 @@ class OdometryBatch(Message):
     v: list[float]
     omega: list[float]
     distance: list[float]  # path length integrated since the last reset, m
+    # Per row the (x, y, theta) covariance's entries xx, xy, xt, yy, yt, tt; empty when
+    # none is modelled (k_left = k_right = 0).
+    pose_covariance: list[tuple[float, float, float, float, float, float]] = []
 
 
 class Transform(Message):
@@ -348,7 +358,8 @@ def odometry_rows(batch: OdometryBatch) -> list[Odometry]:
     return [
         Odometry(stamp_ns=stamp, x=batch.x[i], y=batch.y[i], theta=batch.theta[i],
                  quaternion=yaw_to_quaternion(batch.theta[i]), v=batch.v[i], omega=batch.omega[i],
-                 distance=batch.distance[i])
+                 distance=batch.distance[i],
+                 pose_covariance=pose_covariance_6x6(batch.pose_covariance[i]) if batch.pose_covariance else [])
         for i, stamp in enumerate(batch.stamp_ns)
     ]
 

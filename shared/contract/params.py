@@ -23,6 +23,7 @@ SEED_K_R = 0.97595  # the seed's hand-tuned rotation gain
 Radius = Annotated[float, msgspec.Meta(gt=0.005, lt=1.0, description="wheel radius, m")]
 Separation = Annotated[float, msgspec.Meta(gt=0.01, lt=5.0, description="wheel separation, m")]
 Gain = Annotated[float, msgspec.Meta(gt=0.5, lt=2.0, description="dimensionless duration gain")]
+SlipVariance = Annotated[float, msgspec.Meta(ge=0.0, lt=0.01, description="var(ds) per |ds| of a wheel, m")]
 
 
 class RobotParams(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
@@ -31,6 +32,9 @@ class RobotParams(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
     separation: Separation = NOMINAL_SEPARATION
     k_f: Gain = 1.0  # open-loop drive durations are multiplied by this
     k_r: Gain = 1.0  # open-loop rotation durations are multiplied by this
+    # Non-systematic wheel error, for the odometry's covariance: var(ds) = k |ds| per wheel.
+    k_left: SlipVariance = 0.0
+    k_right: SlipVariance = 0.0
     method: str = "nominal"
     date: str = ""
     residuals: dict[str, float] = {}
@@ -72,7 +76,7 @@ def load_params(source: str | Path | None) -> RobotParams:
         raise ParamsError(f"invalid parameter file {path}: {exc}") from exc
     except msgspec.DecodeError as exc:
         raise ParamsError(f"parameter file {path} is not valid TOML: {exc}") from exc
-    for name in ("radius_left", "radius_right", "separation", "k_f", "k_r"):
+    for name in ("radius_left", "radius_right", "separation", "k_f", "k_r", "k_left", "k_right"):
         if not math.isfinite(getattr(params, name)):
             raise ParamsError(f"invalid parameter file {path}: {name} must be finite")
     return params

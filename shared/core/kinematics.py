@@ -9,6 +9,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from shared.core.covariance import PoseCovariance
+
 # Below this heading change a step is integrated as a straight line: the exact arc
 # formula divides by dtheta and loses precision long before it reaches zero.
 STRAIGHT_STEP_EPS = 1e-6
@@ -22,7 +24,10 @@ class WheelGeometry:
 
 
 def wrap_angle(theta: float) -> float:
-    """Wrap to [-pi, pi)."""
+    """Wrap to [-pi, pi); an angle already there is returned as it is, to the last bit
+    (the formula's adding and taking away pi would round it)."""
+    if -math.pi <= theta < math.pi:
+        return theta
     return (theta + math.pi) % (2.0 * math.pi) - math.pi
 
 
@@ -71,6 +76,7 @@ class ArcState:
     omega: float
     distance: float
     baseline: tuple[int, float, float] | None
+    covariance: tuple[float, ...] = ()  # PoseCovariance.pose, when it is propagated
 
 
 class ArcOdometry:
@@ -79,11 +85,13 @@ class ArcOdometry:
     The first sample only sets the encoder baseline. Each later sample moves the pose by
     the arc the two wheel displacements describe, and derives the twist from the same
     displacements over the elapsed sim time (robust to sampling jitter, unlike reading
-    the instantaneous wheel velocities).
+    the instantaneous wheel velocities). With `k_left`/`k_right` (m: var(ds) = k |ds|)
+    it also propagates the pose covariance (shared/core/covariance.py).
     """
 
-    def __init__(self, geometry: WheelGeometry):
+    def __init__(self, geometry: WheelGeometry, *, k_left: float = 0.0, k_right: float = 0.0):
         self.geometry = geometry
+        self.covariance = PoseCovariance(k_left, k_right, geometry.separation)
         self.x = self.y = self.theta = 0.0  # theta is continuous, not wrapped
         self.v = self.omega = 0.0
         self.distance = 0.0
@@ -91,12 +99,16 @@ class ArcOdometry:
 
     def snapshot(self) -> ArcState:
         """Everything the integration needs to continue exactly where it is."""
-        return ArcState(self.x, self.y, self.theta, self.v, self.omega, self.distance, self._last)
+        return ArcState(self.x, self.y, self.theta, self.v, self.omega, self.distance, self._last,
+                        tuple(self.covariance.pose))
 
     def restore(self, state: ArcState) -> None:
         self.x, self.y, self.theta = state.x, state.y, state.theta
         self.v, self.omega, self.distance = state.v, state.omega, state.distance
         self._last = state.baseline
+        self.covariance.reset()
+        if state.covariance:
+            self.covariance.pose = list(state.covariance)
 
     @property
     def has_baseline(self) -> bool:
@@ -113,6 +125,7 @@ class ArcOdometry:
         self.v = self.omega = 0.0
         self.distance = 0.0
         self._last = None
+        self.covariance.reset()
 
     def update(self, stamp_ns: int, left_position: float, right_position: float) -> bool:
         """Feed one encoder sample (rad). Returns False if it only set the baseline."""
@@ -125,9 +138,10 @@ class ArcOdometry:
         ds_right = (right_position - last_right) * self.geometry.radius_right
         distance = (ds_right + ds_left) / 2.0
         dtheta = (ds_right - ds_left) / self.geometry.separation
+        dt = (stamp_ns - last_stamp) * 1e-9
+        self.covariance.update(self.theta, ds_left, ds_right, dt)
         self.x, self.y, self.theta = integrate_arc(self.x, self.y, self.theta, distance, dtheta)
         self.distance += abs(distance)
-        dt = (stamp_ns - last_stamp) * 1e-9
         if dt > 0.0:
             self.v, self.omega = distance / dt, dtheta / dt
         return True

@@ -39,6 +39,7 @@ from services.nodes.recorder.scene import (
     ACTION_ENTITY,
     ERROR_ENTITY,
     ESTIMATE_ENTITY,
+    ESTIMATED_COLOR,
     MARKER_COLOR,
     TICK_TIMELINE,
     TIMELINE,
@@ -82,6 +83,8 @@ FINAL_FLUSH_S = 8.0  # wall s the last flush may take (a viewer sink that cannot
 ERROR_HISTORY = HISTORY_ROWS
 STRIP_NS = 1_000_000_000  # a trajectory is sent as one strip per second of sim time,
 STRIP_EVERY = 6  # of every 6th pose (10 Hz, 15 mm apart at full speed: a line; every pose is in the transforms)
+CHI2_2DOF_95 = 5.991  # the 95 % quantile of chi-square with 2 degrees of freedom: the ellipse's scale
+ELLIPSE_POINTS = 48
 WHEEL_EVERY_TICKS = 6  # the wheels' drawn rotation at 10 Hz: a picture, not a measurement
 
 
@@ -184,6 +187,7 @@ class Recorder(Node):
         self.info: SimInfo | None = None
         self.wheel_joints: dict[str, rr.urdf.UrdfJoint] = {}
         self.estimate_frames = (ODOM_FRAME, BASE_FRAME)  # until the transform names them
+        self.uncertainty: tuple | None = None  # the newest odometry covariance not drawn yet
         self.next_flush = time.monotonic() + FLUSH_EVERY_S
 
         def route(message_type: type[Message], handler: Callable[[Any], None]):
@@ -401,6 +405,8 @@ class Recorder(Node):
             if not batch.stamp_ns:
                 return
         self.last_odom_ns = batch.stamp_ns[-1]
+        if batch.pose_covariance:  # the newest, drawn at the next flush
+            self.uncertainty = (batch.stamp_ns[-1], batch.x[-1], batch.y[-1], batch.pose_covariance[-1])
         self._poses("estimated", ESTIMATE_ENTITY, batch.stamp_ns, batch.x, batch.y, batch.theta)
         for stamp, x, y, theta in zip(batch.stamp_ns, batch.x, batch.y, batch.theta, strict=True):
             self.odom.add(stamp, (x, y, theta))
@@ -488,6 +494,24 @@ class Recorder(Node):
                 self._send_poses(entity, times, values["x"], values["y"], values["theta"])
         for role, points in self.strips.items():
             self._send_strips(role, points, final=final)
+        self._send_uncertainty()
+
+    def _send_uncertainty(self) -> None:
+        """The 95 % ellipse of the odometry's position covariance, around its newest pose."""
+        if self.uncertainty is None:
+            return
+        stamp, x, y, (xx, xy, _xt, yy, _yt, _tt) = self.uncertainty
+        self.uncertainty = None
+        values, vectors = np.linalg.eigh(np.array([[xx, xy], [xy, yy]]))
+        if values.max() <= 0.0:
+            return
+        angles = np.linspace(0.0, 2.0 * np.pi, ELLIPSE_POINTS)
+        circle = np.stack([np.cos(angles), np.sin(angles)])
+        points = vectors @ (np.sqrt(CHI2_2DOF_95 * np.clip(values, 0.0, None))[:, None] * circle)
+        strip = np.column_stack([points[0] + x, points[1] + y, np.full(ELLIPSE_POINTS, 0.02)])
+        self._set_time(stamp)
+        self.rec.log(f"{ESTIMATE_ENTITY}/uncertainty", rr.LineStrips3D([strip], colors=[ESTIMATED_COLOR],
+                                                                       radii=[0.004]))
 
     def _send_poses(self, entity: str, times: list, x: np.ndarray, y: np.ndarray, theta: np.ndarray) -> None:
         # The true base_link is on the wheel axle (the URDF's), the odometry's on the ground.
