@@ -29,7 +29,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "markers": ("services.nodes.markers", "markers service: the seed's mark_position, every marker kept"),
     "recorder": ("services.nodes.recorder.service",
                  "Rerun recorder: everything under the robot's prefix into a .rrd file"),
+    "record": ("services.nodes.mcap_recorder", "MCAP recorder: every stream of the robot into an .mcap file"),
     # tools
+    "replay": ("services.tools.replay", "publish a recorded .mcap's streams again, in sim time, under any robot"),
     "router": ("services.tools.router", "a Zenoh router, for services in client mode (docker compose)"),
     "secure": ("services.tools.secure", "secure init DIR: a certificate authority, role certificates, access rules"),
     "up": ("services.tools.up", "start every service as its own process and supervise them"),

@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
             summary = msgspec.structs.replace(summary, params=options.params or "nominal")
             path = write_summary(summary, options.run_dir)
             print_report(summary)
-            print(f"\nwrote {path}; logs, markers.jsonl{' and mission.rrd' if options.record else ''} "
+            print(f"\nwrote {path}; logs, markers.jsonl{', mission.rrd and mission.mcap' if options.record else ''} "
                   f"in {options.run_dir}")
             status = 0
     except Interrupted:

@@ -16,7 +16,8 @@ from typing import Any
 
 from shared.contract.keys import ROOT
 
-ROLES = ("sim", "odometry", "controller", "markers", "recorder", "mission", "calibrate", "viewer", "router")
+ROLES = ("sim", "odometry", "controller", "markers", "recorder", "record", "replay", "mission", "calibrate", "viewer",
+         "router")
 PARTICIPANTS = ("controller", "calibrate", "mission")  # may join the lockstep, each under its own name (the
 # mission only to hold it while it sets a run up)
 
@@ -28,6 +29,10 @@ PUBLISH: dict[str, tuple[str, ...]] = {
     "controller": ("cmd/wheels", "controller/status", "@lockstep/horizon/controller"),
     "calibrate": ("cmd/wheels", "@lockstep/horizon/calibrate"),
     "markers": ("markers/added",),
+    # A replay publishes recorded streams again: as trusted as the sim (the rules do not
+    # tell robots apart, so it could replay onto a live robot's keys).
+    "replay": ("clock", "joint_states", "ground_truth", "state", "odom", "odom/batch", "tf/odom/base_link",
+               "cmd/wheels", "controller/status", "markers/added"),
 }
 SERVE: dict[str, tuple[str, ...]] = {
     "sim": ("sim/info", "sim/reset", "sim/history", "sim/stats"),
@@ -35,6 +40,7 @@ SERVE: dict[str, tuple[str, ...]] = {
     "controller": ("controller/goals", "controller/stats"),
     "markers": ("markers", "markers/mark", "markers/stats"),
     "recorder": ("recorder/stats",),
+    "record": ("record/stats",),
 }
 TOKENS: dict[str, tuple[str, ...]] = {
     "sim": ("sim/alive/*",),
@@ -47,6 +53,7 @@ COMMAND_QUERIES: dict[str, tuple[str, ...]] = {
     "mission": ("sim/reset", "odom/reset", "controller/goals", "markers/mark"),
     "calibrate": ("sim/reset", "odom/reset"),
     "controller": ("markers/mark",),  # a marker after each drive
+    "replay": ("odom/reset",),  # to start the odometry at a recorded pose
 }
 EVERYTHING = (f"{ROOT}/**", f"{ROOT}/*/@lockstep/**")
 ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable", "liveliness_token",

@@ -44,7 +44,7 @@ from shared.mesh.session import (
 
 log = logging.getLogger("wheelmesh.supervision")
 REPO = Path(__file__).resolve().parents[2]
-STOP_ORDER = ("controller", "odometry", "markers", "recorder", "sim")
+STOP_ORDER = ("controller", "odometry", "markers", "recorder", "record", "sim")
 READY_TIMEOUT_S = 60.0
 WATCH_PERIOD_S = 0.2  # wall s between looks at the service processes
 RESTART_PAUSE_S = (0.2, 1.0, 2.0, 5.0)  # wall s before the 1st, 2nd, 3rd, later restart of a service
@@ -156,7 +156,8 @@ def add_mesh_arguments(parser: argparse.ArgumentParser, *, realtime_default: flo
     parser.add_argument("--realtime-factor", type=float, default=realtime_default,
                         help=f"sim seconds per wall second, an upper bound in lockstep; 0 = as fast as possible "
                              f"(default {realtime_default:g})")
-    parser.add_argument("--no-record", action="store_true", help="do not start the Rerun recorder")
+    parser.add_argument("--no-record", action="store_true",
+                        help="do not start the recorders (Rerun: mission.rrd, MCAP: mission.mcap)")
     parser.add_argument("--viewer", nargs="?", const=SPAWN_VIEWER, default=None, metavar="URL",
                         help="also stream the recording, as it is written, to a Rerun viewer: without URL, open one "
                              f"(it stays open after the run; one already on port {VIEWER_PORT} is used); with URL, "
@@ -276,6 +277,7 @@ class ServiceMesh:
         if o.record:
             viewer = [] if o.viewer is None else ["--connect-viewer", viewer_url(o.viewer)]
             commands["recorder"] = ["recorder", *connect, "--save", str(o.run_dir / "mission.rrd"), *viewer]
+            commands["record"] = ["record", *connect, "--output", str(o.run_dir / "mission.mcap")]
         return {name: [argv[0], *self._common(), *argv[1:]] for name, argv in commands.items()}
 
     def start(self) -> None:

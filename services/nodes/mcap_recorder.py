@@ -1,0 +1,65 @@
+"""`wheelmesh record --output FILE.mcap`: every stream of a robot into an MCAP file, in the
+robotics format Foxglove and the `mcap` CLI open (the format: shared/contract/mcap_format.py).
+
+Zenoh callbacks only queue the raw sample; the node's thread decodes it (the bus counts
+and skips what does not decode) and writes it. Never truncates: a restarted recorder
+writes the next free `<stem>.<n>.mcap`. SIGINT/SIGTERM finish the file (its summary and
+index); after a SIGKILL the chunks written so far still read sequentially. Replay it
+with `wheelmesh replay`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import threading
+from pathlib import Path
+
+import msgspec
+
+from shared.contract.keys import Keys
+from shared.contract.mcap_format import McapLog, recorded_streams
+from shared.mesh.bus import Bus, RawSample
+from shared.mesh.service import ConfigError, Node, ServiceContext, add_service_arguments
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_service_arguments(parser)
+    parser.add_argument("--output", type=Path, default=Path("mission.mcap"), help="the MCAP file to write (new)")
+
+
+def run(args: argparse.Namespace) -> int:
+    path, n = args.output, 0
+    while path.exists():  # a restart: the next segment, never over what an earlier one wrote
+        n += 1
+        path = args.output.with_name(f"{args.output.stem}.{n}{args.output.suffix}")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        stream = path.open("xb")
+    except OSError as exc:
+        raise ConfigError(f"cannot write {path}: {exc.strerror}") from exc
+    with stream, ServiceContext(args, "record") as ctx:
+        McapRecorder(ctx.bus, ctx.keys, ctx.stop, stream).run()
+    return 0
+
+
+class McapRecorder(Node):
+    def __init__(self, bus: Bus, keys: Keys, stop: threading.Event, stream):
+        super().__init__("record", bus, keys, stop)
+        self.log_file = McapLog(stream, keys)
+        self.decoders = {key: msgspec.msgpack.Decoder(message_type)
+                         for key, message_type in recorded_streams(keys).items()}
+        self.on(RawSample, self._on_sample)
+        bus.subscribe_raw(keys.everything, self.inbox)
+        self.serve_stats()
+        self.log.info("recording %d streams of %s into %s", len(self.decoders), keys.prefix, stream.name)
+
+    def _on_sample(self, sample: RawSample) -> None:
+        decoder = self.decoders.get(sample.key)
+        message = self.bus.decode(sample, decoder)  # counts every key, decodes the recorded ones
+        if message is not None:
+            self.log_file.write(sample.key, message)
+
+    def on_stop(self) -> None:
+        self.handle_pending()
+        self.log_file.finish()
+        self.log.info("recording finished: %d messages", self.log_file.messages)
