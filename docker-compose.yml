@@ -43,7 +43,7 @@ services:
     depends_on: []
     command: ["router", "--secure", "/secrets", "--listen", "tls/0.0.0.0:7447"]
     ports:
-      - "127.0.0.1:7447:7447"
+      - "127.0.0.1:${WHEELMESH_PORT:-7447}:7447"  # the host's port: WHEELMESH_PORT if 7447 is taken
 
   sim:
     <<: *service

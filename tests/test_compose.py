@@ -17,7 +17,7 @@ from docker_engine import docker_engine
 
 from services.cli import build_parser
 
-from conftest import REPO
+from conftest import REPO, free_port
 
 COMPOSE = yaml.safe_load((REPO / "docker-compose.yml").read_text())
 SERVICES = COMPOSE["services"]
@@ -52,7 +52,7 @@ def test_compose_has_a_router_every_service_and_a_one_shot_mission_of_settable_l
         if name != "router":
             assert command[command.index("--zenoh-mode"):][:2] == ["--zenoh-mode", "client"]
             assert command[command.index("--connect"):][:2] == ["--connect", "tls/router:7447"]
-    assert SERVICES["router"]["ports"] == ["127.0.0.1:7447:7447"]  # the host's loopback only
+    assert interpolated(SERVICES["router"]["ports"]) == ["127.0.0.1:7447:7447"]  # the host's loopback only
     assert "wheelmesh secure init /secrets" in SERVICES["secrets"]["command"][0]
     mission = SERVICES["mission"]["command"]
     assert interpolated(mission)[mission.index("--laps") + 1] == "10"
@@ -86,8 +86,9 @@ def test_docker_compose_up_runs_one_lap_and_everything_stops_cleanly(tmp_path_fa
             assert (project / "secrets" / "mission.key").exists()
             figures["secrets s"] = time.monotonic() - start
             start = time.monotonic()
+            # A free host port: a mesh of the machine's own may hold 7447.
             up = engine.run(*compose, "up", "--build", "--exit-code-from", "mission", cwd=project, timeout=900,
-                            env={"WHEELMESH_LAPS": "1"})
+                            env={"WHEELMESH_LAPS": "1", "WHEELMESH_PORT": str(free_port())})
             figures["up --build s"] = time.monotonic() - start
             assert up.returncode == 0, (up.stdout + up.stderr)[-4000:]
             ids = engine.run(*compose, "ps", "-q", cwd=project).stdout.split()

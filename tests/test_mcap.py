@@ -14,6 +14,7 @@ from mcap.reader import make_reader
 from shared.contract.keys import Keys
 from shared.contract.mcap_format import read_log
 from shared.contract.messages import Marker, OdometryBatch, ServiceStats, StateBatch
+from shared.contract.params import load_params
 from shared.mesh.bus import RequestError
 
 from conftest import LocalMesh, free_port, run_cli, wait_for
@@ -77,6 +78,28 @@ def _answers(mesh: LocalMesh, keys: Keys) -> bool:
         return True
     except RequestError:
         return False
+
+
+def test_calibrate_from_a_recording_fits_the_true_geometry_offline(tmp_path):
+    """An asymmetric robot's recorded lap (its odometry 2.6 m off with nominal parameters):
+    least squares on the recording alone recovers its geometry."""
+    run_dir = tmp_path / "run"
+    demo = run_cli("demo", "--laps", "1", "--endpoint", f"tcp/127.0.0.1:{free_port()}", "--run-dir", str(run_dir),
+                   "--sim-arg=--true-radius-left=0.0505", "--sim-arg=--true-radius-right=0.0495",
+                   "--sim-arg=--true-separation=0.33")
+    assert demo.returncode == 0, demo.stderr[-3000:]
+    output = tmp_path / "from_recording.toml"
+    fit = run_cli("calibrate", "--from", str(run_dir / "mission.mcap"), "--output", str(output))
+    assert fit.returncode == 0, fit.stderr[-3000:]
+    params = load_params(output)
+    assert params.radius_left == pytest.approx(0.0505, rel=1e-3)
+    assert params.radius_right == pytest.approx(0.0495, rel=1e-3)
+    assert params.separation == pytest.approx(0.33, rel=1e-3)
+    assert "0 touching" in fit.stdout and params.method == "least squares from mission.mcap"
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"junk")
+    refused = run_cli("calibrate", "--from", str(junk))
+    assert refused.returncode == 2 and refused.stderr.count("\n") == 1 and "not an MCAP recording" in refused.stderr
 
 
 def test_replay_refuses_what_cannot_work_with_one_line(tmp_path):

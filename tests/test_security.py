@@ -132,11 +132,17 @@ def test_a_markers_identity_cannot_drive_answer_for_the_sim_or_join_as_the_contr
     first = wait_for(lambda: _newest(truths), timeout=30, what="ground truth through the router")
     markers = secure_mesh.session("markers")
     drive = markers.publisher(keys.cmd_wheels, must_arrive=True)
-    for _ in range(20):  # 2 s of wall time, 10 s of sim time at x5
+    seen = [first]
+
+    def five_seconds_driven() -> bool:  # of sim time (x5: about 1 s of wall time, more on a loaded machine)
         drive.put(WheelCommand(left=3.0, right=3.0))
+        newest = _newest(truths)
+        seen.append(newest or seen[-1])
         time.sleep(0.1)
-    still = _newest(truths)
-    assert still.stamp_ns > first.stamp_ns + 5e9  # time ran
+        return seen[-1].stamp_ns > first.stamp_ns + 5e9
+
+    wait_for(five_seconds_driven, timeout=60, what="5 s of sim time")
+    still = seen[-1]
     assert abs(still.x - first.x) < 0.005  # did not move (it creeps 13 um/s settling; driven: 0.15 m/s)
     # The controller's identity drives it (the rule, not the command, stopped the markers).
     controller = secure_mesh.session("controller")

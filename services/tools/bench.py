@@ -14,6 +14,8 @@
    (Euler on wheel velocities sampled by a 20 Hz timer) against ours (exact arc on
    encoder positions).
 4. Cost growth: mesh wall time against the number of laps, with the slope of a linear fit.
+7. Calibration with noise: least squares' spread over seeded noisy calibrations of an
+   asymmetric robot, and UMBmark before and after its correction.
 6. Odometry consistency: seeded laps of a noisy robot (the `lab` preset), the normalised
    estimation error squared of the final pose against the propagated covariance.
 5. Security's cost: the same laps on a plain mesh and on a secure one (`--secure`: mutual
@@ -55,6 +57,8 @@ from shared.mesh.supervision import REPO, MeshOptions, ServiceMesh
 
 CONTROL_HZ = 60
 CLOSED_LOOP_PERIOD = 6  # the controller's default: 10 Hz over 60 Hz state
+# The README's asymmetric robot (its "Calibration" section), as `wheelmesh sim --true-*` flags.
+ASYMMETRIC_ROBOT = {"radius-left": 0.0505, "radius-right": 0.0495, "separation": 0.33}
 BATCH_ROWS = 30  # the sim's default batch
 
 
@@ -63,6 +67,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--closed-loop-laps", default="1,10", help="lap counts for the closed-loop overhead runs")
     parser.add_argument("--messages", type=int, default=20000, help="messages per throughput run")
     parser.add_argument("--pings", type=int, default=2000, help="round trips per latency run")
+    parser.add_argument("--calibration-seeds", type=int, default=10,
+                        help="seeded noisy calibrations for the repeatability of least squares")
     parser.add_argument("--consistency-runs", type=int, default=30,
                         help="seeded lab-preset laps for the odometry's consistency (NEES)")
     parser.add_argument("--secure-laps", type=int, default=1, help="laps of the secure-against-plain comparison")
@@ -77,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
         closed_laps = [int(v) for v in args.closed_loop_laps.split(",") if v]
     except ValueError as exc:
         raise ConfigError(f"--laps and --closed-loop-laps take comma-separated integers: {exc}") from exc
-    counts = [*laps, *closed_laps, args.secure_laps, args.consistency_runs]
+    counts = [*laps, *closed_laps, args.secure_laps, args.consistency_runs, args.calibration_seeds]
     if any(n < 1 for n in counts) or args.messages < 100 or args.pings < 10:
         raise ConfigError("laps must be positive, --messages >= 100, --pings >= 10")
     if args.secure is not None and not (args.secure / "ca.pem").is_file():
@@ -97,6 +103,8 @@ def run(args: argparse.Namespace) -> int:
     print_secure(results["secure"])
     results["consistency"] = odometry_consistency(args.consistency_runs)
     print_consistency(results["consistency"])
+    results["calibration_noise"] = calibration_with_noise(args.calibration_seeds)
+    print_calibration_noise(results["calibration_noise"])
     args.output.write_text(json.dumps(results, indent=2) + "\n")
     print(f"\nwrote {args.output}")
     return 0
@@ -222,6 +230,49 @@ def odometry_consistency(runs: int, laps: int = 1, preset: str = "lab") -> dict:
     return {"runs": runs, "laps": laps, "preset": preset, "nees": full, "nees_position": position,
             "mean_nees": statistics.fmean(full), "band_3dof": chi2_mean_band(3, runs),
             "mean_nees_position": statistics.fmean(position), "band_2dof": chi2_mean_band(2, runs)}
+
+
+def calibration_with_noise(seeds: int, preset: str = "lab") -> dict:
+    """`wheelmesh calibrate` (shortened: 3 runs, 8 segments, one square each way) on the
+    README's asymmetric robot with the `preset`'s noise, once per seed: how far least
+    squares lands from the truth, how much the estimates spread, and UMBmark's E_max,syst
+    before and after its correction."""
+    rows = []
+    for seed in range(seeds):
+        with tempfile.TemporaryDirectory(prefix="wheelmesh-bench-calibration-") as directory:
+            output = Path(directory) / "calibration.toml"
+            truth = [f"--sim-arg=--true-{name}={value}" for name, value in ASYMMETRIC_ROBOT.items()]
+            result = subprocess.run(
+                [sys.executable, "-m", "services.cli", "calibrate", "--runs", "3", "--segments", "8",
+                 "--umbmark-runs", "1", "--output", str(output), "--log-dir", directory,
+                 f"--sim-arg=--realism={preset}", f"--sim-arg=--noise-seed={seed}", *truth],
+                capture_output=True, text=True, timeout=900, cwd=REPO)
+            if result.returncode != 0:
+                raise RuntimeError(f"wheelmesh calibrate (seed {seed}): {result.stderr.strip()[-500:]}")
+            params = msgspec.toml.decode(output.read_bytes())
+            umbmark = [float(line.split("E_max,syst = ")[1].split(" m")[0]) for line in result.stdout.splitlines()
+                       if line.startswith("UMBmark ") and "E_max,syst = " in line]
+        rows.append({"seed": seed, **{k: params[k] for k in ("radius_left", "radius_right", "separation")},
+                     "umbmark_before_m": umbmark[0], "umbmark_after_m": umbmark[1]})
+        print(f"  seed {seed}: r_L {rows[-1]['radius_left']:.5f}, r_R {rows[-1]['radius_right']:.5f}, "
+              f"b {rows[-1]['separation']:.5f}; UMBmark {umbmark[0]:.3f} -> {umbmark[1]:.3f} m", flush=True)
+    truth = {"radius_left": ASYMMETRIC_ROBOT["radius-left"], "radius_right": ASYMMETRIC_ROBOT["radius-right"],
+             "separation": ASYMMETRIC_ROBOT["separation"]}
+    spread = {name: {"mean": statistics.fmean(r[name] for r in rows), "stdev": statistics.stdev(r[name] for r in rows),
+                     "worst_error_pct": max(abs(r[name] / value - 1) * 100 for r in rows)}
+              for name, value in truth.items()}
+    return {"seeds": seeds, "preset": preset, "truth": truth, "runs": rows, "spread": spread}
+
+
+def print_calibration_noise(c: dict) -> None:
+    print(f"\nleast squares with noise ({c['preset']} preset, {c['seeds']} seeds, shortened calibrate):")
+    for name, s in c["spread"].items():
+        print(f"  {name:<13} truth {c['truth'][name]:.5f}  mean {s['mean']:.5f}  stdev {s['stdev']:.1e}  "
+              f"worst {s['worst_error_pct']:.3f} %")
+    before = [r["umbmark_before_m"] for r in c["runs"]]
+    after = [r["umbmark_after_m"] for r in c["runs"]]
+    print(f"  UMBmark E_max,syst: {statistics.fmean(before):.3f} m before, {statistics.fmean(after):.3f} m after "
+          f"({statistics.fmean(before) / statistics.fmean(after):.1f}x)")
 
 
 def chi2_mean_band(dof: int, runs: int, z: float = 1.959964) -> tuple[float, float]:

@@ -1,13 +1,18 @@
 """`wheelmesh calibrate`: drive a simulator of its own, print the seed's Tables 1 and 2,
 least squares, UMBmark and a held-out comparison, and write `calibration.toml`
-(the procedure: services/tools/calibration.py)."""
+(the procedure: services/tools/calibration.py). `--from FILE.mcap`: least squares on a
+recorded run instead, offline."""
 
 from __future__ import annotations
 
 import argparse
+import struct
 from pathlib import Path
 
-from services.tools.calibration import calibrate
+import msgspec
+from mcap.exceptions import McapError
+
+from services.tools.calibration import calibrate, calibrate_from_recording
 from shared.mesh.service import ConfigError
 
 
@@ -23,11 +28,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="extra argument for its `wheelmesh sim`, e.g. --sim-arg=--true-separation=0.33")
     parser.add_argument("--seed", type=int, default=1, help="random seed of the mixed-motion segments")
     parser.add_argument("--log-dir", type=Path, default=Path("runs/calibration"), help="where the sim logs")
+    parser.add_argument("--from", dest="recording", type=Path, default=None, metavar="FILE.mcap",
+                        help="fit least squares on this recording (`wheelmesh record`) instead of driving")
     parser.add_argument("--secure", metavar="DIR", default=None,
                         help="a secure mesh with the secrets in DIR (`wheelmesh secure init DIR`)")
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.recording is not None:
+        if not args.recording.is_file():
+            raise ConfigError(f"--from {args.recording}: no such recording")
+        try:
+            calibrate_from_recording(args.recording, args.output)
+        except (OSError, McapError, msgspec.DecodeError, struct.error) as exc:
+            raise ConfigError(f"--from {args.recording}: not an MCAP recording of wheelmesh ({exc})") from exc
+        except ValueError as exc:  # nothing to fit
+            raise ConfigError(str(exc)) from exc
+        return 0
     if args.runs < 3 or args.segments < 3 or args.umbmark_runs < 1 or not 0.5 <= args.side <= 5:
         raise ConfigError("need --runs >= 3, --segments >= 3, --umbmark-runs >= 1, 0.5 <= --side <= 5")
     calibrate(args.output, sim_args=args.sim_arg, log_dir=args.log_dir, endpoint=args.endpoint, runs=args.runs,

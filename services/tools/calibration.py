@@ -7,7 +7,8 @@ commands the wheels, and never reads the simulator's true parameters: only wheel
 and ground truth. Then:
 1. the seed's method: N straight runs and N spins at 1 rad/s for 4 s (Tables 1 and 2),
    medians and MAD, r and l; k_f from a move to (1, 0) and k_r from a rotation of pi;
-2. least squares on the ticks of mixed-motion segments: r_L, r_R, b with standard errors;
+2. least squares on windows of 10 ticks of mixed-motion segments: r_L, r_R, b with
+   standard errors;
 3. UMBmark: n clockwise and n counter-clockwise squares driven on odometry, before and
    after its correction;
 4. a report: each method's parameters and the odometry error it gives on a held-out
@@ -32,7 +33,8 @@ import msgspec
 from services.tools.calibration_picture import draw_calibration
 from shared.contract.course import LAP_LEGS
 from shared.contract.keys import Keys
-from shared.contract.messages import Goal, ResetReply, ResetRequest, SimInfo
+from shared.contract.mcap_format import read_log
+from shared.contract.messages import Goal, ResetReply, ResetRequest, SimInfo, StateBatch
 from shared.contract.params import RobotParams, dump_params
 from shared.core.calibration import (
     LeastSquaresFit,
@@ -89,7 +91,8 @@ def calibrate(output: Path, *, sim_args: list[str], log_dir: Path, endpoint: str
     draw_calibration(picture, dx=report.dx, dtheta=report.dtheta, seed=report.seed, fit=report.least_squares,
                      before=report.umbmark_before, after=report.umbmark_after,
                      title=f"wheelmesh calibrate, {report.params.date}: "
-                           f"{len(report.dx)} runs, {report.least_squares.observations} ticks, "
+                           f"{len(report.dx)} runs, {report.least_squares.observations} windows of "
+                           f"{OBSERVATION_TICKS} ticks, "
                            f"{len(report.umbmark_before.cw_errors)} squares each way")
     print(f"\nwrote {output}: use it with --params {output}; the pictures: {picture}")
     return report
@@ -206,7 +209,9 @@ class Calibration:
             segment = self.driver.drive(left * scale, right * scale, rng.uniform(1.5, 3.0), trace=trace)
             if not self.checks["least-squares segments"].clean(f"segment {i + 1}", segment.contacts):
                 continue
-            for before, after in zip(trace, trace[1:], strict=False):
+            # Over windows of ticks, not single ticks (see observations_from_recording).
+            ends = trace[::OBSERVATION_TICKS] + ([trace[-1]] if (len(trace) - 1) % OBSERVATION_TICKS else [])
+            for before, after in zip(ends, ends[1:], strict=False):
                 observations.add(_wheels(before), _true_pose(before), _wheels(after), _true_pose(after))
             self.progress(f"least squares: segment {i + 1}/{segments} "
                           f"({left * scale:+.2f}, {right * scale:+.2f}) rad/s")
@@ -292,6 +297,82 @@ class Calibration:
         return Report(dx, dtheta, seed, seed_params, fit, before, after, umb_params, params, held_out, contacts)
 
 
+# A pair of consecutive rows further apart than this was not driven: a reset placed the
+# robot (its truth jumps, the encoders do not) or rebuilt the world (the encoders restart).
+MAX_TICK_TRAVEL_M, MAX_TICK_TURN_RAD, MAX_TICK_WHEEL_RAD = 0.05, 0.5, 1.0
+OBSERVATION_TICKS = 10  # ticks per observation (1/6 s at 60 Hz)
+
+
+def observations_from_recording(path: Path, window: int = OBSERVATION_TICKS) -> tuple[Observations, dict[str, int]]:
+    """Least-squares observations from a recording's `state` (`wheelmesh record`): the
+    wheel and pose increments over each `window` consecutive ticks of one sim run, unless
+    something but the ground touched the robot or the ticks were not driven; the pairs of
+    ticks left out, by reason. Windows, not single ticks: a noisy robot's encoder counts
+    are whole, and over one tick their rounding is a few per cent of the increment, noise
+    in the regressors that biases least squares (b came out 1.1 % long on the lab preset);
+    over 10 ticks it is a hundredth of that, and the windows are still short enough to be
+    arcs (longer ones take in starts and stops, which the distance model does not fit)."""
+    observations, left_out = Observations(), {"touching": 0, "not driven (a reset)": 0, "ticks missing": 0}
+    previous = window_start = None  # rows: (epoch, tick, wheels, pose, contacts)
+    for _topic, _stamp, batch in read_log(path, {"state": StateBatch}):
+        for i, tick in enumerate(batch.tick):
+            row = (batch.epoch, tick, (batch.left_position[i], batch.right_position[i]),
+                   (batch.x[i], batch.y[i], batch.theta[i]), batch.contacts[i])
+            if previous is not None and previous[0] == row[0] and tick <= previous[1]:
+                continue  # a row published again
+            why = None if previous is None else _not_driven(previous, row)
+            if why is not None:
+                left_out[why] += 1
+                window_start = row  # start again after it
+            elif window_start is None:
+                window_start = row
+            elif tick - window_start[1] >= window:
+                observations.add(window_start[2], window_start[3], row[2], row[3])
+                window_start = row
+            previous = row
+    return observations, left_out
+
+
+def _not_driven(before: tuple, after: tuple) -> str | None:
+    """Why the pair of rows (epoch, tick, wheels, pose, contacts) cannot be an
+    observation, or None."""
+    if before[0] != after[0] or after[1] != before[1] + 1:
+        return "ticks missing"
+    if before[4] or after[4]:
+        return "touching"
+    (x0, y0, theta0), (x1, y1, theta1) = before[3], after[3]
+    if (math.hypot(x1 - x0, y1 - y0) > MAX_TICK_TRAVEL_M or abs(wrap_angle(theta1 - theta0)) > MAX_TICK_TURN_RAD
+            or max(abs(a - b) for a, b in zip(after[2], before[2], strict=True)) > MAX_TICK_WHEEL_RAD):
+        return "not driven (a reset)"
+    return None
+
+
+def calibrate_from_recording(recording: Path, output: Path) -> LeastSquaresFit:
+    """Least squares on a recorded run, offline; prints the fit, writes `output`."""
+    observations, left_out = observations_from_recording(recording)
+    if len(observations.dtheta) < 3:
+        raise ValueError(f"{recording}: {len(observations.dtheta)} usable pairs of ticks: nothing to fit")
+    fit = observations.fit()
+    print(f"least squares on {recording} ({fit.observations} windows of {OBSERVATION_TICKS} ticks; pairs of ticks "
+          "left out: "
+          + ", ".join(f"{count} {why}" for why, count in left_out.items()) + ")")
+    print(f"  r_L = {fit.radius_left:.5f} +- {fit.stderr_radius_left:.1e} m, r_R = {fit.radius_right:.5f} +- "
+          f"{fit.stderr_radius_right:.1e} m, b = {fit.separation:.5f} +- {fit.stderr_separation:.1e} m; rms "
+          f"residuals {fit.rms_heading_residual:.1e} rad, {fit.rms_distance_residual:.1e} m per window")
+    params = RobotParams(radius_left=fit.radius_left, radius_right=fit.radius_right, separation=fit.separation,
+                         method=f"least squares from {recording.name}",
+                         date=datetime.now(UTC).isoformat(timespec="seconds"),
+                         residuals={"rms_heading_rad": fit.rms_heading_residual,
+                                    "rms_distance_m": fit.rms_distance_residual,
+                                    "stderr_radius_left_m": fit.stderr_radius_left,
+                                    "stderr_radius_right_m": fit.stderr_radius_right,
+                                    "stderr_separation_m": fit.stderr_separation})
+    output.parent.mkdir(parents=True, exist_ok=True)
+    output.write_bytes(dump_params(params))
+    print(f"wrote {output} (geometry only: the open-loop gains need drives): use it with --params {output}")
+    return fit
+
+
 def _with(params: RobotParams, **changes) -> RobotParams:
     return msgspec.structs.replace(params, **changes)
 
@@ -321,10 +402,11 @@ def print_report(r: Report) -> None:
     print(f"seed method: r = {r.seed.radius:.5f} m, l = {r.seed.separation:.5f} m, "
           f"k_f = {r.seed_params.k_f:.5f}, k_r = {r.seed_params.k_r:.5f}   (seed: 0.05, 0.32, 1.00802, 0.97595)")
     f = r.least_squares
-    print(f"least squares ({f.observations} ticks): r_L = {f.radius_left:.5f} +- {f.stderr_radius_left:.1e} m, "
+    print(f"least squares ({f.observations} windows of {OBSERVATION_TICKS} ticks): r_L = {f.radius_left:.5f} +- "
+          f"{f.stderr_radius_left:.1e} m, "
           f"r_R = {f.radius_right:.5f} +- {f.stderr_radius_right:.1e} m, b = {f.separation:.5f} +- "
           f"{f.stderr_separation:.1e} m; rms residuals {f.rms_heading_residual:.1e} rad, "
-          f"{f.rms_distance_residual:.1e} m per tick")
+          f"{f.rms_distance_residual:.1e} m per window")
     for name, u in (("before", r.umbmark_before), ("after", r.umbmark_after)):
         print(f"UMBmark {name}: CW centre ({u.cw_centre[0]:+.4f}, {u.cw_centre[1]:+.4f}) m, CCW centre "
               f"({u.ccw_centre[0]:+.4f}, {u.ccw_centre[1]:+.4f}) m, E_max,syst = {u.e_max_syst:.4f} m, "

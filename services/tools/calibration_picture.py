@@ -1,7 +1,7 @@
 """`calibration.png`: what `wheelmesh calibrate` measured, as pictures (matplotlib, Agg).
 
 Top: the seed's Tables 1 and 2 as strip plots (each run a point, the median a line) and
-the least-squares residuals per tick (heading and distance). Bottom: the UMBmark plot,
+the least-squares residuals per window of ticks (heading and distance). Bottom: the UMBmark plot,
 Borenstein & Feng's figure: the end points of the clockwise and counter-clockwise
 squares and their centres of gravity, before and after the correction, each panel at
 its own scale (the correction shrinks them by orders of magnitude).
@@ -52,7 +52,7 @@ def _strip(axes, values: list[float], median: float, title: str, unit: str) -> N
 
 
 def _residuals(axes, fit: LeastSquaresFit) -> None:
-    axes.set_title(f"least squares: residuals of {fit.observations} ticks")
+    axes.set_title(f"least squares: residuals of {fit.observations} windows")
     if not len(fit.heading_residuals):
         axes.text(0.5, 0.5, "no residuals", ha="center", va="center", transform=axes.transAxes)
         return
@@ -67,7 +67,7 @@ def _residuals(axes, fit: LeastSquaresFit) -> None:
         axes.hist(scaled, bins=50, range=(low, high), color=color, alpha=0.6,
                   label=f"{name}: rms {rms * 1e6:.2f}, {outside} outside the plot")
     axes.set_yscale("log")
-    axes.set_xlabel("residual per tick (urad or um)")
+    axes.set_xlabel("residual per window (urad or um)")
     axes.set_ylabel("ticks")
     axes.grid(True, linewidth=0.3)
     axes.legend(fontsize=8, loc="upper left")
