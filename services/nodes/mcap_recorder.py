@@ -19,7 +19,7 @@ import msgspec
 from shared.contract.keys import Keys
 from shared.contract.mcap_format import McapLog, recorded_streams
 from shared.mesh.bus import Bus, RawSample
-from shared.mesh.service import ConfigError, Node, ServiceContext, add_service_arguments
+from shared.mesh.service import ConfigError, Node, ServiceContext, add_service_arguments, free_segment
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -28,10 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    path, n = args.output, 0
-    while path.exists():  # a restart: the next segment, never over what an earlier one wrote
-        n += 1
-        path = args.output.with_name(f"{args.output.stem}.{n}{args.output.suffix}")
+    path = free_segment(args.output)  # a restart: the next segment, never over what an earlier one wrote
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         stream = path.open("xb")

@@ -22,6 +22,7 @@ import signal
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 from types import FrameType
 from typing import Any
 
@@ -189,3 +190,13 @@ class Node:
                 self.handle_pending()
                 return
             self.handle_next(min(remaining, self.POLL_S))
+
+
+def free_segment(path: Path) -> Path:
+    """`path` if it does not exist, else the first free `<stem>.<n><suffix>`: a restarted
+    recorder continues in a new segment and never truncates what an earlier one wrote."""
+    candidate, n = path, 0
+    while candidate.exists():
+        n += 1
+        candidate = path.with_name(f"{path.stem}.{n}{path.suffix}")
+    return candidate

@@ -72,7 +72,7 @@ from shared.core.figures import heading_error, position_error
 from shared.core.history import StampedHistory
 from shared.mesh.batch_history import HISTORY_ROWS, fetch_history
 from shared.mesh.bus import Bus, RawSample, RequestError
-from shared.mesh.service import Node, ServiceContext, add_service_arguments
+from shared.mesh.service import Node, ServiceContext, add_service_arguments, free_segment
 
 GAP_RETRY_S = 1.0  # wall s between attempts to fetch missed rows (our link may still be coming back)
 GAP_GIVE_UP_S = 60.0
@@ -96,16 +96,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--connect-viewer", metavar="URL", nargs="?", const="", default=None,
                         help="also stream to a running viewer (Rerun's --connect; renamed: --connect is Zenoh's)")
     parser.add_argument("--no-png", action="store_true", help="do not write the PNG beside the recording")
-
-
-def free_segment(path: Path) -> Path:
-    """`path` if it does not exist, else the first free `<stem>.<n><suffix>`: a restarted
-    recorder continues in a new segment and never truncates what an earlier one wrote."""
-    candidate, n = path, 0
-    while candidate.exists():
-        n += 1
-        candidate = path.with_name(f"{path.stem}.{n}{path.suffix}")
-    return candidate
 
 
 def run(args: argparse.Namespace) -> int:
