@@ -332,11 +332,11 @@ def test_the_sim_stops_the_wheels_after_the_command_timeout_and_ignores_a_stale_
     bus.put(KEYS.cmd_wheels, WheelCommand(left=3.0, right=3.0, stamp_ns=sim.stamp_ns))
     bus.put(KEYS.cmd_wheels, WheelCommand(left=9.0, right=9.0, stamp_ns=sim.stamp_ns - stamp(1)))  # stale
     sim.handle_pending()
-    assert (sim.command.left, sim.command.right) == (3.0, 3.0)
+    assert (sim.robots[0].command.left, sim.robots[0].command.right) == (3.0, 3.0)
     for _ in range(60):  # no command for 1 s: stopped after 0.5 s
         sim.advance()
     sim.flush()
-    assert (sim.command.left, sim.command.right) == (0.0, 0.0)
+    assert (sim.robots[0].command.left, sim.robots[0].command.right) == (0.0, 0.0)
     assert abs(bus.last(KEYS.ground_truth).v) < 0.005
     ticks = [tick for batch in bus.published[KEYS.state] for tick in batch.tick]
     assert ticks == list(range(91))  # one row per tick, in batches of at most 30
@@ -377,7 +377,7 @@ def test_a_wheel_command_stamped_far_from_sim_time_is_refused_and_pins_nothing(b
     bus.put(KEYS.cmd_wheels, WheelCommand(left=1.0, right=1.0, stamp_ns=sim.stamp_ns))
     sim.handle_pending()
     assert bus.malformed == {"cmd/wheels (stamp outside the window)": 1}
-    assert (sim.command.left, sim.command.right) == (1.0, 1.0)  # the next honest command still wins
+    assert (sim.robots[0].command.left, sim.robots[0].command.right) == (1.0, 1.0)  # the next honest command still wins
 
 
 def test_a_state_batch_from_far_ahead_is_refused_and_a_new_sim_run_drops_the_goals(bus):

@@ -23,7 +23,9 @@ import sys
 import time
 from dataclasses import dataclass
 
-from shared.contract.course import LAP_LEGS, lap_goals
+import msgspec
+
+from shared.contract.course import LAP_LEGS, StartPose, lap_goals
 from shared.contract.keys import Keys
 from shared.contract.messages import (
     ControllerStatus,
@@ -55,6 +57,7 @@ MARK_REPLY_TIMEOUT_S = 15.0  # wall s: the marker recorder waits up to 10 s for 
 MARKERS_TIMEOUT_S = 30.0  # wall s the mission waits for the marker of every drive
 SIM_BACK_TIMEOUT_S = 30.0  # wall s the mission waits for a simulator whose token went (a link down)
 START_LABEL, END_LABEL = "mission start", "mission end"
+ORIGIN = StartPose(0.0, 0.0, 0.0, 0)  # the seed's start
 SEED_TABLE3 = {"true": Pose2D(x=-0.44, y=-0.29, theta=-0.31), "odom": Pose2D(x=-3.22, y=0.33, theta=1.43)}
 
 
@@ -76,10 +79,14 @@ def check_mission_arguments(args: argparse.Namespace) -> None:
 class BoxesMission:
     """Drives the laps over `bus`; it stops waiting as soon as `bus.stop` is set."""
 
-    def __init__(self, bus: Bus, keys: Keys, *, progress=lambda line: print(line, file=sys.stderr, flush=True)):
+    def __init__(self, bus: Bus, keys: Keys, *, progress=lambda line: print(line, file=sys.stderr, flush=True),
+                 start: StartPose = ORIGIN):
+        """`start`: where the robot starts and the leg it drives first (a fleet's robots
+        start at different corners)."""
         self.bus = bus
         self.keys = keys
         self.progress = progress
+        self.start = start
         # Only the (sparse) controller status: the poses of the instants that matter come
         # from markers, so the mission adds no per-tick load to the mesh.
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
@@ -191,39 +198,62 @@ class BoxesMission:
         """The mission's figures; None if `bus.stop` was set first. `timeout`: wall s for
         the goals (default: from the mission's length and the sim's pace, `expected_wall_s`)."""
         try:
-            return self._run(laps, timeout, ready_timeout)
+            self.prepare(laps, timeout, ready_timeout)
+            # Hold a lockstep sim at one tick while the world, the odometry and the goals are
+            # set: the run then starts at the same instant whatever the requests' timing.
+            with LockstepHold(self.bus, self.keys, "mission") as now_ns:
+                world_ns = self.place(now_ns, fresh_world=True)
+                self.hand_goals(world_ns)
+            return self.drive()
         except Interrupted as exc:
             self.progress(str(exc))
             return None
 
-    def _run(self, laps: int, timeout: float, ready_timeout: float) -> MissionSummary:
+    def prepare(self, laps: int, timeout: float | None, ready_timeout: float) -> None:
+        """Before the hold: the controller is there and idle, the markers counted, the goals made."""
         self._wait(lambda: self.status is not None, "the controller's status", ready_timeout)
         if self.status.current_action != "idle":
             raise RuntimeError("the controller is busy with other goals; wait for it or restart it")
-        markers_before = len(self._request(self.keys.markers, None, MarkerList, ready_timeout).markers)
+        self.ready_timeout = ready_timeout
+        self.laps = laps
+        self.markers_before = len(self._request(self.keys.markers, None, MarkerList, ready_timeout).markers)
         if timeout is None:
             info = self._request(self.keys.sim_info, None, SimInfo, ready_timeout)
             timeout = expected_wall_s(laps, info.realtime_factor)
-        goals = lap_goals(laps)
-        # Hold a lockstep sim at one tick while the world, the odometry and the goals are
-        # set: the run then starts at the same instant whatever the requests' timing.
-        with LockstepHold(self.bus, self.keys, "mission") as now_ns:
-            reset = self._request(self.keys.sim_reset, ResetRequest(fresh_physics=True), ResetReply, ready_timeout)
-            # Everything counts from the tick the new world started at: the sim may have
-            # stepped a few ticks before it saw the hold (a busy sim at 100x real time).
-            world_ns = max(now_ns, reset.stamp_ns)
-            # From then on, whatever of the old world is still on its way.
-            odom = self._request(self.keys.odom_reset, ResetRequest(after_stamp_ns=world_ns), Odometry,
-                                 ready_timeout)
-            # Start once the odometry's reset has taken effect and the robot has settled.
-            start_ns = world_ns + int(SETTLE_S * 1e9)
-            reply = self.bus.request(self.keys.controller_goals, GoalsRequest(goals=goals, start_stamp_ns=start_ns),
-                                     GoalsReply, timeout=10.0)
+        self.timeout = timeout
+        self.goals = lap_goals(laps, self.start.first_leg)
+
+    def place(self, now_ns: int, *, fresh_world: bool) -> int:
+        """Held: the robot at its start (in a fresh world: every robot at its start, every
+        encoder at zero); the stamp everything counts from."""
+        reset = self._request(self.keys.sim_reset, ResetRequest(x=self.start.x, y=self.start.y, theta=self.start.theta,
+                                                                fresh_physics=fresh_world),
+                              ResetReply, self.ready_timeout)
+        # Everything counts from the tick the new world started at: the sim may have
+        # stepped a few ticks before it saw the hold (a busy sim at 100x real time).
+        return max(now_ns, reset.stamp_ns)
+
+    def hand_goals(self, world_ns: int) -> None:
+        """Held: the odometry reset to the start from `world_ns` on, the goals sent to start
+        once it has taken effect and the robot has settled."""
+        # From `world_ns` on: whatever of the old world is still on its way is not counted.
+        odom = self._request(self.keys.odom_reset, ResetRequest(x=self.start.x, y=self.start.y, theta=self.start.theta,
+                                                                after_stamp_ns=world_ns),
+                             Odometry, self.ready_timeout)
+        self.start_ns = world_ns + int(SETTLE_S * 1e9)
+        self.reply = self.bus.request(self.keys.controller_goals,
+                                      GoalsRequest(goals=self.goals, start_stamp_ns=self.start_ns),
+                                      GoalsReply, timeout=10.0)
+        self.odom_start = (odom.x, odom.y, odom.theta)
+
+    def drive(self) -> MissionSummary:
+        """After the hold: follow the goals to the end (sending them again to a controller
+        that restarted), then the figures."""
+        goals, reply = self.goals, self.reply
         self.controller_present = True  # it answered: from now on its going away counts
         self._hand(goals, reply)
-        initial = self._instant_at(start_ns, START_LABEL, 60.0)
+        initial = self._instant_at(self.start_ns, START_LABEL, 60.0)
         wall_start, sim_start = time.monotonic(), initial.stamp_ns
-        start = (odom.x, odom.y, odom.theta)
         last_report = wall_start
         sent, reply_now = len(goals), reply
 
@@ -242,17 +272,19 @@ class BoxesMission:
 
         while True:
             try:
-                self._wait(done, f"{len(goals)} goals", timeout, controller_needed=True)
+                self._wait(done, f"{len(goals)} goals", self.timeout, controller_needed=True)
                 break
             except ControllerLost:
-                resent = self._resend_after_controller_loss(goals, start, markers_before, reply_now.instance)
+                resent = self._resend_after_controller_loss(goals, self.odom_start, self.markers_before,
+                                                            reply_now.instance)
                 if resent is not None:
                     sent, reply_now = resent
         final = self._instant_at(self.status.stamp_ns + int(SETTLE_S * 1e9), END_LABEL, 60.0)
         wall = time.monotonic() - wall_start
-        recorded = self._drive_markers(goals, markers_before)
+        recorded = self._drive_markers(goals, self.markers_before)
         markers = [m for m in recorded if m.label not in (START_LABEL, END_LABEL)]
-        return summarise(laps, initial, final, markers, self.status.mode, wall)
+        summary = summarise(self.laps, initial, final, markers, self.status.mode, wall)
+        return msgspec.structs.replace(summary, robot=self.keys.robot, start_leg=self.start.first_leg)
 
     def _resend_after_controller_loss(self, goals: list, start: tuple[float, float, float], markers_before: int,
                                       instance: int) -> tuple[int, GoalsReply] | None:
@@ -383,16 +415,19 @@ def _target(goals: list, index: int, start: tuple[float, float, float], recorded
     return pose
 
 
-def print_report(summary: MissionSummary) -> None:
+def print_report(summary: MissionSummary, *, name_robot: bool = False) -> None:
+    """The seed's Table 3, the per-lap figures and the closure; `name_robot`: one robot of a fleet."""
     c = summary.closure
-    print(f"\nTable 3 - start and end poses after {summary.laps_requested} laps ({summary.mode})")
+    robot = f"robot {summary.robot} (first leg {summary.start_leg + 1}), " if name_robot else ""
+    print(f"\nTable 3 - {robot}start and end poses after {summary.laps_requested} laps ({summary.mode})")
     print(f"{'pose':<9}{'x_real':>9}{'y_real':>9}{'th_real':>9}{'x_odom':>9}{'y_odom':>9}{'th_odom':>9}")
     for name, row in (("initial", summary.initial), ("final", summary.final)):
         t, o = row.true, row.odom
         print(f"{name:<9}{t.x:>9.3f}{t.y:>9.3f}{t.theta:>9.3f}{o.x:>9.3f}{o.y:>9.3f}{o.theta:>9.3f}")
-    s = SEED_TABLE3
-    print(f"{'seed':<9}{s['true'].x:>9.2f}{s['true'].y:>9.2f}{s['true'].theta:>9.2f}"
-          f"{s['odom'].x:>9.2f}{s['odom'].y:>9.2f}{s['odom'].theta:>9.2f}")
+    if summary.start_leg == 0:  # the seed started at the origin
+        s = SEED_TABLE3
+        print(f"{'seed':<9}{s['true'].x:>9.2f}{s['true'].y:>9.2f}{s['true'].theta:>9.2f}"
+              f"{s['odom'].x:>9.2f}{s['odom'].y:>9.2f}{s['odom'].theta:>9.2f}")
     if summary.laps:
         print(f"\n{'lap':>4}{'sim s':>9}{'odom-true m':>13}{'odom-true rad':>15}{'true-start m':>14}")
         for lap in summary.laps:

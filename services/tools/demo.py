@@ -18,6 +18,7 @@ import msgspec
 
 from services.tools.boxes_mission import BoxesMission, add_mission_arguments, check_mission_arguments, print_report
 from services.tools.calibration import calibrate
+from services.tools.fleet_mission import FleetMission, print_fleet_report
 from shared.contract.summary import write_summary
 from shared.mesh.session import Interrupted
 from shared.mesh.supervision import ServiceMesh, add_mesh_arguments, mesh_options
@@ -50,17 +51,27 @@ def run(args: argparse.Namespace) -> int:
         print(f"wheelmesh demo: {', '.join(mesh.services)} up ({info.pacing}); "
               f"{args.laps} laps, {options.control_mode}; run directory {options.run_dir}", flush=True)
         mesh.watch()
-        summary = BoxesMission(mesh.bus, mesh.keys).run(args.laps, timeout=args.timeout)
+        fleet = len(mesh.fleet) > 1
+        if fleet:
+            summary = FleetMission(mesh.bus, mesh.fleet).run(args.laps, timeout=args.timeout)
+        else:
+            summary = BoxesMission(mesh.bus, mesh.keys).run(args.laps, timeout=args.timeout)
         if mesh.died is not None:
             raise mesh.died
         if summary is None:
             status = 130
         else:
-            summary = msgspec.structs.replace(summary, params=options.params or "nominal")
+            params = options.params or "nominal"
+            if fleet:
+                summary.robots = {name: msgspec.structs.replace(robot, params=params)
+                                  for name, robot in summary.robots.items()}
+            else:
+                summary = msgspec.structs.replace(summary, params=params)
             path = write_summary(summary, options.run_dir)
-            print_report(summary)
-            print(f"\nwrote {path}; logs, markers.jsonl{', mission.rrd and mission.mcap' if options.record else ''} "
-                  f"in {options.run_dir}")
+            (print_fleet_report if fleet else print_report)(summary)
+            files = "markers.<robot>.jsonl, mission.rrd, mission.<robot>.mcap" if fleet else \
+                "markers.jsonl, mission.rrd, mission.mcap"
+            print(f"\nwrote {path}; logs, {files if options.record else files.split(',')[0]} in {options.run_dir}")
             status = 0
     except Interrupted:
         status = 130

@@ -1,14 +1,22 @@
-"""The seed's course, defined once: the legs of a lap, the corners they make, the boxes.
+"""The seed's course, defined once: the legs of a lap, the corners they make, the boxes,
+and where each robot of a fleet starts.
 
 The seed's Part 4 starts at the origin facing +x and sends four "turn left 90 degrees,
 then drive" goals per lap: (0, 3.75), (0, 2.9), (0, 3.75), (0, 2.9). That is a
 counter-clockwise rectangle with corners (0, 0), (0, 3.75), (-2.9, 3.75), (-2.9, 0).
 The boxes stand inside it, at least 0.6 m from the path.
+
+Several robots share the course by starting at different corners, each facing along the
+leg that ends there, and driving the same legs from there (the lap's legs rotated): they
+all move the same way round, never less than a leg apart, so they do not meet in the
+nominal case. The course has four corners, so at most four robots; on the open floor
+each robot drives its own rectangle, side by side in lanes.
 """
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 from shared.contract.messages import Box, Goal
 
@@ -40,6 +48,32 @@ WORLDS: dict[str, list[Box]] = {"boxes": BOXES, "open": []}
 DEFAULT_WORLD = "boxes"
 
 
+MAX_ROBOTS = {"boxes": len(LAP_LEGS), "open": 16}
+LANE_SPACING = 4.4  # m between the rectangles of robots on the open floor (the course is 2.9 m wide)
+_CORNER_HEADINGS = (0.0, math.pi / 2, math.pi, -math.pi / 2)  # arriving at corner k, wrapped
+
+
+class StartPose(NamedTuple):
+    """Where a robot starts a mission and which leg of the lap it drives first."""
+
+    x: float
+    y: float
+    theta: float
+    first_leg: int  # 0-based: the lap's legs from this one on
+
+
+def start_poses(world: str, robots: int) -> list[StartPose]:
+    """The start of each of `robots` robots on `world` (the first at the origin): on the
+    course the corners spread round it, on the open floor one lane each."""
+    if not 1 <= robots <= MAX_ROBOTS[world]:
+        raise ValueError(f"the {world} world has room for 1 to {MAX_ROBOTS[world]} robots, not {robots}"
+                         + (" (one per corner; --world open has lanes for more)" if world == "boxes" else ""))
+    if world == "open":
+        return [StartPose(index * LANE_SPACING, 0.0, 0.0, 0) for index in range(robots)]
+    corners = [round(index * len(LAP_LEGS) / robots) for index in range(robots)]
+    return [StartPose(*COURSE_CORNERS[k], _CORNER_HEADINGS[k], k) for k in corners]
+
+
 def leg_label(lap: int, leg: int) -> str:
     return f"lap {lap} leg {leg}"
 
@@ -52,10 +86,12 @@ def parse_leg_label(label: str) -> tuple[int, int] | None:
     return None
 
 
-def lap_goals(laps: int) -> list[Goal]:
-    """The seed's goals as poses in the robot frame: (0, leg, pi/2) = turn left, drive."""
+def lap_goals(laps: int, first_leg: int = 0) -> list[Goal]:
+    """The seed's goals as poses in the robot frame: (0, leg, pi/2) = turn left, drive;
+    from the lap's leg `first_leg` on (a robot that starts at another corner)."""
+    legs = LAP_LEGS[first_leg:] + LAP_LEGS[:first_leg]
     return [
         Goal(x=0.0, y=leg, theta=math.pi / 2, label=leg_label(lap, leg_index))
         for lap in range(1, laps + 1)
-        for leg_index, leg in enumerate(LAP_LEGS, 1)
+        for leg_index, leg in enumerate(legs, 1)
     ]

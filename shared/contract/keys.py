@@ -10,6 +10,30 @@ DEFAULT_ROBOT = "diffbot"
 _CHUNK = re.compile(r"^[A-Za-z0-9_.-]+$")
 
 
+MAX_ROBOTS = 16
+
+
+def robot_names(spec: str | None, base: str = DEFAULT_ROBOT) -> list[str]:
+    """The robots of `--robots`: a count N (`<base>1` ... `<base>N`; 1 is `base` alone) or
+    names `a,b,c`; None is `base` alone. Raises ValueError with a one-line reason."""
+    if spec is None:
+        names = [base]
+    elif spec.strip().isdigit():
+        count = int(spec)
+        if not 1 <= count <= MAX_ROBOTS:
+            raise ValueError(f"--robots {spec}: between 1 and {MAX_ROBOTS} robots")
+        names = [base] if count == 1 else [f"{base}{index}" for index in range(1, count + 1)]
+    else:
+        names = [name.strip() for name in spec.split(",")]
+        if len(set(names)) != len(names):
+            raise ValueError(f"--robots {spec!r}: a robot is named twice")
+        if not 1 <= len(names) <= MAX_ROBOTS:
+            raise ValueError(f"--robots {spec!r}: between 1 and {MAX_ROBOTS} robots")
+    for name in names:
+        Keys(name)  # one key chunk each
+    return names
+
+
 @dataclass(frozen=True)
 class Keys:
     """All key expressions of one robot. Build once per service: `Keys(args.robot)`."""

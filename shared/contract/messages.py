@@ -170,6 +170,7 @@ class SimInfo(Message):
     boxes: list[Box]
     course: list[tuple[float, float]]  # the corners of the seed's rectangle, CCW
     joints: list[str]
+    robots: list[str] = []  # every robot of the world (this one among them)
 
 
 class ResetRequest(Message):

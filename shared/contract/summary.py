@@ -55,6 +55,17 @@ class MissionSummary(msgspec.Struct, omit_defaults=True):
     wall_time_s: float
     realtime_factor: float | None
     params: str | None = None  # the believed parameters, when the tool that ran it knows them
+    robot: str | None = None  # its robot's name
+    start_leg: int = 0  # the lap's leg it drove first (0: from the origin, as the seed; a fleet's robots differ)
+
+
+class FleetSummary(msgspec.Struct):
+    """`summary.json` of a mission of several robots in one world: each robot's figures."""
+
+    robots: dict[str, MissionSummary]
+    sim_time_s: float  # the longest robot's
+    wall_time_s: float
+    realtime_factor: float | None
 
 
 def _pose(p: Pose2D) -> tuple[float, float, float]:
@@ -104,7 +115,7 @@ def summarise(laps: int, initial: Instant, final: Instant, markers: list[Marker]
     )
 
 
-def write_summary(summary: MissionSummary, run_dir: Path) -> Path:
+def write_summary(summary: MissionSummary | FleetSummary, run_dir: Path) -> Path:
     run_dir.mkdir(parents=True, exist_ok=True)
     path = run_dir / SUMMARY_FILE
     path.write_bytes(msgspec.json.format(msgspec.json.encode(summary), indent=2) + b"\n")

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 
-from shared.contract.keys import DEFAULT_ROBOT, Keys
+from shared.contract.keys import DEFAULT_ROBOT, Keys, robot_names
 from shared.contract.messages import ServiceStats, SimInfo
 from shared.contract.params import ParamsError, load_params
 from shared.core.goal_executor import MODES, OPEN_LOOP
@@ -119,6 +119,7 @@ class ServiceProcess:
 @dataclass
 class MeshOptions:
     robot: str = DEFAULT_ROBOT
+    robots: list[str] = field(default_factory=list)  # several robots in one world (empty: `robot` alone)
     endpoint: str = DEFAULT_ENDPOINT
     run_dir: Path = Path("runs")
     params: str | None = None
@@ -137,6 +138,9 @@ class MeshOptions:
 
 def add_mesh_arguments(parser: argparse.ArgumentParser, *, realtime_default: float = 1.0) -> None:
     parser.add_argument("--robot", default=DEFAULT_ROBOT, help="robot name, the key prefix wheelmesh/<robot>/")
+    parser.add_argument("--robots", default=None, metavar="N|A,B,...",
+                        help="several robots in one world: a count (<robot>1 ... <robot>N) or names; an odometry, "
+                             "a controller, a marker recorder and an MCAP recorder per robot, one Rerun recorder")
     parser.add_argument("--endpoint", default=None,
                         help=f"where the simulator listens and the others connect (default {DEFAULT_ENDPOINT}; "
                              f"with --secure {DEFAULT_SECURE_ENDPOINT})")
@@ -178,7 +182,7 @@ def mesh_options(args: argparse.Namespace) -> MeshOptions:
         except ParamsError as exc:
             raise ConfigError(str(exc)) from exc
     try:
-        Keys(args.robot)
+        robots = robot_names(args.robots, args.robot)
     except ValueError as exc:
         raise ConfigError(str(exc)) from exc
     if args.realtime_factor < 0:
@@ -196,7 +200,8 @@ def mesh_options(args: argparse.Namespace) -> MeshOptions:
         except ZenohConfigError as exc:
             raise ConfigError(str(exc)) from exc
     return MeshOptions(
-        robot=args.robot, endpoint=endpoint, run_dir=args.run_dir or new_run_dir(), secure=args.secure,
+        robot=robots[0], robots=robots if len(robots) > 1 else [], endpoint=endpoint,
+        run_dir=args.run_dir or new_run_dir(), secure=args.secure,
         params=args.params, control_mode=args.control_mode, control_period=args.control_period,
         lockstep=args.pacing == "lockstep",
         realtime_factor=args.realtime_factor, record=not args.no_record, gui=args.gui,
@@ -243,42 +248,59 @@ def new_run_dir(root: Path = Path("runs")) -> Path:
 
 
 class ServiceMesh:
-    """Start, watch and stop the services of one robot."""
+    """Start, watch and stop the services of one robot, or of every robot of a fleet."""
 
     def __init__(self, options: MeshOptions, *, stop: threading.Event | None = None):
         """`stop`: the supervisor's own stop event; its bus's waits end when it is set."""
         self.options = options
         self.stop_event = stop or threading.Event()
-        self.keys = Keys(options.robot)
+        self.fleet = [Keys(name) for name in options.robots or [options.robot]]
+        self.keys = self.fleet[0]
         self.services: dict[str, ServiceProcess] = {}
+        self.roles: dict[str, tuple[Keys, str]] = {}  # service -> (the robot it answers for, its role)
         self.bus: Bus | None = None
         self.died: ServiceDied | None = None  # the first service that exited under `watch`
         self.restarted: dict[str, int] = {}  # service -> times started again
         self._lock = threading.Lock()
 
-    def _common(self) -> list[str]:
-        common = ["--robot", self.options.robot, *(["--secure", self.options.secure] if self.options.secure else [])]
+    def _common(self, robot: str) -> list[str]:
+        common = ["--robot", robot, *(["--secure", self.options.secure] if self.options.secure else [])]
         if self.options.log_level:
             common += ["--log-level", self.options.log_level]
         return common
 
     def service_commands(self) -> dict[str, list[str]]:
+        """Service name -> its command line. A fleet's per-robot services are named (and
+        write files named) with their robot: `odometry.a`, `markers.a.jsonl`."""
         o = self.options
         connect = ["--connect", o.endpoint]
         params = ["--params", o.params] if o.params else []
         pacing = (["--lockstep"] if o.lockstep else []) + ["--realtime-factor", str(o.realtime_factor)]
-        commands = {
-            "sim": ["sim", "--listen", o.endpoint, *pacing, *(["--gui"] if o.gui else []), *o.sim_args],
-            "odometry": ["odometry", *connect, *params, "--checkpoint", str(o.run_dir / "odometry.checkpoint")],
-            "controller": ["controller", *connect, *params, "--mode", o.control_mode,
-                           *([] if o.control_period is None else ["--control-period", str(o.control_period)])],
-            "markers": ["markers", *connect, "--file", str(o.run_dir / "markers.jsonl")],
+        fleet = len(self.fleet) > 1
+        robots = ["--robots", ",".join(keys.robot for keys in self.fleet)] if fleet else []
+        commands: dict[str, tuple[Keys, list[str]]] = {
+            "sim": (self.keys, ["sim", "--listen", o.endpoint, *pacing, *(["--gui"] if o.gui else []), *robots,
+                                *o.sim_args]),
         }
+        for keys in self.fleet:
+            tag = f".{keys.robot}" if fleet else ""
+
+            def file(stem: str, suffix: str, tag=tag) -> str:
+                return str(o.run_dir / f"{stem}{tag}{suffix}")
+
+            commands[f"odometry{tag}"] = (keys, ["odometry", *connect, *params,
+                                                 "--checkpoint", file("odometry", ".checkpoint")])
+            commands[f"controller{tag}"] = (keys, ["controller", *connect, *params, "--mode", o.control_mode, *(
+                [] if o.control_period is None else ["--control-period", str(o.control_period)])])
+            commands[f"markers{tag}"] = (keys, ["markers", *connect, "--file", file("markers", ".jsonl")])
+            if o.record:
+                commands[f"record{tag}"] = (keys, ["record", *connect, "--output", file("mission", ".mcap")])
         if o.record:
             viewer = [] if o.viewer is None else ["--connect-viewer", viewer_url(o.viewer)]
-            commands["recorder"] = ["recorder", *connect, "--save", str(o.run_dir / "mission.rrd"), *viewer]
-            commands["record"] = ["record", *connect, "--output", str(o.run_dir / "mission.mcap")]
-        return {name: [argv[0], *self._common(), *argv[1:]] for name, argv in commands.items()}
+            commands["recorder"] = (self.keys, ["recorder", *connect, *robots, "--save", str(o.run_dir / "mission.rrd"),
+                                                *viewer])
+        self.roles = {name: (keys, argv[0]) for name, (keys, argv) in commands.items()}
+        return {name: [argv[0], *self._common(keys.robot), *argv[1:]] for name, (keys, argv) in commands.items()}
 
     def start(self) -> None:
         self.options.run_dir.mkdir(parents=True, exist_ok=True)
@@ -298,15 +320,18 @@ class ServiceMesh:
         deadline = time.monotonic() + timeout
         info: SimInfo | None = None
         for name in self.services:
-            key, reply_type = (self.keys.sim_info, SimInfo) if name == "sim" else (self.keys.stats(name), ServiceStats)
-            try:
-                reply = self.bus.request_when_answering(key, None, reply_type, alive=self.check_alive,
-                                                        timeout=max(deadline - time.monotonic(), 0.0))
-            except RequestError as exc:
-                waiting = list(self.services)[list(self.services).index(name):]
-                raise RuntimeError(f"not ready within {timeout:g} s: {', '.join(waiting)} ({exc})") from exc
-            if name == "sim":
-                info = reply
+            keys, role = self.roles[name]
+            # The sim answers for every robot of its world; the others for their own.
+            asks = [(k.sim_info, SimInfo) for k in self.fleet] if role == "sim" else [(keys.stats(role), ServiceStats)]
+            for key, reply_type in asks:
+                try:
+                    reply = self.bus.request_when_answering(key, None, reply_type, alive=self.check_alive,
+                                                            timeout=max(deadline - time.monotonic(), 0.0))
+                except RequestError as exc:
+                    waiting = list(self.services)[list(self.services).index(name):]
+                    raise RuntimeError(f"not ready within {timeout:g} s: {', '.join(waiting)} ({exc})") from exc
+                if role == "sim" and info is None:
+                    info = reply
         return info
 
     def watch(self) -> None:
@@ -367,7 +392,8 @@ class ServiceMesh:
         if self.bus is not None:
             self.bus.close()
             self.bus = None
-        names = [n for n in STOP_ORDER if n in self.services] + [n for n in self.services if n not in STOP_ORDER]
+        names = sorted(self.services, key=lambda name: STOP_ORDER.index(self.roles[name][1])
+                       if self.roles[name][1] in STOP_ORDER else len(STOP_ORDER))
         for name in names:
             self.services[name].send_signal(signal.SIGINT)
         for name in names:

@@ -40,6 +40,7 @@ def overhead(laps: int, control_hz: float, ticks: int, mode: str = OPEN_LOOP, co
     pacing = Pacing(control_hz=control_hz)
     timebase = pacing.timebase
     physics = Physics(TrueRobot(), physics_hz=pacing.physics_hz)
+    robot = physics.robots[0]
     executor = GoalExecutor(RobotParams().geometry, mode=mode)
     executor.add_goals(lap_goals(laps))
     odometry = ArcOdometry(RobotParams().geometry)
@@ -49,15 +50,15 @@ def overhead(laps: int, control_hz: float, ticks: int, mode: str = OPEN_LOOP, co
     start = time.perf_counter()
     for tick in range(ticks):
         stamp = timebase.tick_stamp_ns(tick)
-        positions, _velocities = physics.wheel_states()
-        physics.pose()
+        positions, _velocities = robot.wheel_states()
+        robot.pose()
         odometry.update(stamp, *positions)
         poses[tick] = (odometry.x, odometry.y, odometry.theta)
         if mode == OPEN_LOOP:
             left, right, _ = executor.step(stamp)
         elif tick % control_period == 0:
             left, right, _ = executor.step(stamp, poses.pop(tick - control_period, poses[tick]))
-        physics.set_wheel_rates(left, right)
+        robot.set_wheel_rates(left, right)
         physics.step(steps)
     elapsed = time.perf_counter() - start
     physics.close()
@@ -67,13 +68,14 @@ def overhead(laps: int, control_hz: float, ticks: int, mode: str = OPEN_LOOP, co
 def _least_squares_in_process(physics: Physics, steps: int) -> RobotParams:
     """The least-squares calibration of `wheelmesh calibrate`, on an in-process drive."""
     observations = Observations()
+    robot = physics.robots[0]
     for left, right in CALIBRATION_SEGMENTS:
-        physics.place(0.0, 0.0, 0.0)
-        before = (physics.wheel_states()[0], physics.pose()[:3])
-        physics.set_wheel_rates(left, right)
+        physics.place(0, 0.0, 0.0, 0.0)
+        before = (robot.wheel_states()[0], robot.pose()[:3])
+        robot.set_wheel_rates(left, right)
         for _ in range(CALIBRATION_SEGMENT_TICKS):
             physics.step(steps)
-            after = (physics.wheel_states()[0], physics.pose()[:3])
+            after = (robot.wheel_states()[0], robot.pose()[:3])
             observations.add(before[0], before[1], after[0], after[1])
             before = after
     fit = observations.fit()
@@ -89,6 +91,7 @@ def accuracy(laps: int) -> dict:
     calibrated = _least_squares_in_process(calibration_world, steps)
     calibration_world.close()
     physics = Physics(TrueRobot(**ACCURACY_ROBOT), physics_hz=pacing.physics_hz)
+    robot = physics.robots[0]
     executor = GoalExecutor(calibrated.geometry, mode=CLOSED_LOOP)
     executor.add_goals(lap_goals(laps))
     ours = ArcOdometry(calibrated.geometry)
@@ -97,7 +100,7 @@ def accuracy(laps: int) -> dict:
     tick = 0
     while True:
         stamp = timebase.tick_stamp_ns(tick)
-        positions, velocities = physics.wheel_states()  # the seed's node kept the latest velocities
+        positions, velocities = robot.wheel_states()  # the seed's node kept the latest velocities
         ours.update(stamp, *positions)
         while next_timer_ns <= stamp:
             seed.step(SEED_TIMER_S, *velocities)
@@ -105,10 +108,10 @@ def accuracy(laps: int) -> dict:
         left, right, _ = executor.step(stamp, (ours.x, ours.y, ours.theta))
         if executor.idle:
             break
-        physics.set_wheel_rates(left, right)
+        robot.set_wheel_rates(left, right)
         physics.step(steps)
         tick += 1
-    x, y, theta, _v, _omega = physics.pose()
+    x, y, theta, _v, _omega = robot.pose()
     physics.close()
     rows = {}
     for name, estimate in (("seed (nominal, Euler on 20 Hz velocities)", seed),

@@ -1,4 +1,4 @@
-"""PyBullet physics of the world and the robot; no messaging here.
+"""PyBullet physics of the world and its robots; no messaging here.
 
 Repeatable wheel contact: each wheel *collides* as a sphere of the wheel's radius
 (it looks like a cylinder). A sphere touches the ground in exactly one point, in the
@@ -50,11 +50,19 @@ SOLVER_ITERATIONS = 100
 
 
 class Physics:
-    """One PyBullet client with the ground, the world's boxes and the robot."""
+    """One PyBullet client with the ground, the world's boxes and one or more robots."""
 
-    def __init__(self, robot: TrueRobot, *, physics_hz: float, gui: bool = False, world: str = DEFAULT_WORLD):
-        robot.validate()
-        self.robot = robot
+    def __init__(self, robots: TrueRobot | list[TrueRobot], *, physics_hz: float, gui: bool = False,
+                 world: str = DEFAULT_WORLD, names: list[str] | None = None,
+                 starts: list[tuple[float, float, float]] | None = None):
+        """`names` and `starts` (x, y, theta) per robot; default one robot at the origin."""
+        robots = [robots] if isinstance(robots, TrueRobot) else list(robots)
+        names = names or [f"robot {index}" for index in range(len(robots))]
+        starts = starts or [(0.0, 0.0, 0.0)] * len(robots)
+        if not len(robots) == len(names) == len(starts):
+            raise ValueError("one name and one start pose per robot")
+        for robot in robots:
+            robot.validate()
         self.dt = 1.0 / physics_hz
         self.client = pybullet.connect(pybullet.GUI if gui else pybullet.DIRECT)
         self._p = _Bound(self.client)
@@ -67,30 +75,18 @@ class Physics:
         self._p.setGravity(0, 0, -9.81)
         self.plane = self._p.loadURDF("plane.urdf")
         self.boxes = WORLDS[world]
-        self._box_names = {self._add_box(box): box.name for box in self.boxes}
-        self._mean_radius = (robot.radius_left + robot.radius_right) / 2.0
-        with tempfile.TemporaryDirectory() as tmp:
-            urdf = Path(tmp) / "diffbot.urdf"
-            urdf.write_text(robot_urdf(robot.radius_left, robot.radius_right, robot.separation,
-                                       chassis_mass=robot.chassis_mass, wheel_mass=robot.wheel_mass))
-            self.body = self._p.loadURDF(str(urdf), basePosition=(0, 0, self._mean_radius))
-        joint_index = {
-            self._p.getJointInfo(self.body, i)[1].decode(): i for i in range(self._p.getNumJoints(self.body))
-        }
-        self.wheels = [joint_index[name] for name in robot.joints]
-        # PyBullet reports the base's centre of mass; base_link is offset from it.
-        inertial_pos, inertial_orn = self._p.getDynamicsInfo(self.body, -1)[3:5]
-        self._com_to_link = self._p.invertTransform(inertial_pos, inertial_orn)
-        caster = joint_index["caster_joint"]
-        for wheel in self.wheels:
-            self._p.changeDynamics(
-                self.body, wheel, lateralFriction=robot.wheel_friction,
-                spinningFriction=0.0, rollingFriction=0.0, linearDamping=0.0, angularDamping=0.0,
-            )
-        self._p.changeDynamics(self.body, caster, lateralFriction=0.0, spinningFriction=0.0, rollingFriction=0.0)
-        self._p.changeDynamics(self.body, -1, linearDamping=0.0, angularDamping=0.0)
-        self.set_wheel_rates(0.0, 0.0)
+        # What can touch a robot, by body id: the boxes and the other robots.
+        self.names: dict[int, str] = {self._add_box(box): box.name for box in self.boxes}
+        self.robots = [RobotBody(self._p, robot, start, self.plane, self.names) for robot, start in
+                       zip(robots, starts, strict=True)]
+        for body, name in zip(self.robots, names, strict=True):
+            self.names[body.body] = name
         self.settle()
+
+    @property
+    def robot(self) -> TrueRobot:
+        """The first robot's true geometry (the only one's, in a world of one)."""
+        return self.robots[0].robot
 
     def _add_box(self, box: Box) -> int:
         half = [s / 2.0 for s in box.size]
@@ -99,9 +95,55 @@ class Physics:
         return self._p.createMultiBody(0, shape, visual, basePosition=box.center)
 
     def settle(self, steps: int = 120) -> None:
-        """Let the robot come to rest on its wheels and caster before time starts."""
+        """Let the robots come to rest on their wheels and casters before time starts."""
         for _ in range(steps):
             self._p.stepSimulation()
+
+    def step(self, steps: int) -> None:
+        for _ in range(steps):
+            self._p.stepSimulation()
+
+    def place(self, index: int, x: float, y: float, theta: float) -> None:
+        """Teleport robot `index`, at rest, and let the world settle."""
+        self.robots[index].place(x, y, theta)
+        self.settle()
+
+    def close(self) -> None:
+        if pybullet.isConnected(self.client):
+            pybullet.disconnect(self.client)
+
+
+class RobotBody:
+    """One robot in a Physics world: its motors, encoders, pose and contacts."""
+
+    def __init__(self, p: _Bound, robot: TrueRobot, start: tuple[float, float, float], plane: int,
+                 names: dict[int, str]):
+        self._p = p
+        self.robot = robot
+        self._plane = plane
+        self._names = names  # the world's, by body id (shared: it grows as robots are added)
+        self._mean_radius = (robot.radius_left + robot.radius_right) / 2.0
+        with tempfile.TemporaryDirectory() as tmp:
+            urdf = Path(tmp) / "diffbot.urdf"
+            urdf.write_text(robot_urdf(robot.radius_left, robot.radius_right, robot.separation,
+                                       chassis_mass=robot.chassis_mass, wheel_mass=robot.wheel_mass))
+            x, y, theta = start
+            self.body = p.loadURDF(str(urdf), basePosition=(x, y, self._mean_radius),
+                                   baseOrientation=p.getQuaternionFromEuler((0, 0, theta)))
+        joint_index = {p.getJointInfo(self.body, i)[1].decode(): i for i in range(p.getNumJoints(self.body))}
+        self.wheels = [joint_index[name] for name in robot.joints]
+        # PyBullet reports the base's centre of mass; base_link is offset from it.
+        inertial_pos, inertial_orn = p.getDynamicsInfo(self.body, -1)[3:5]
+        self._com_to_link = p.invertTransform(inertial_pos, inertial_orn)
+        caster = joint_index["caster_joint"]
+        for wheel in self.wheels:
+            p.changeDynamics(
+                self.body, wheel, lateralFriction=robot.wheel_friction,
+                spinningFriction=0.0, rollingFriction=0.0, linearDamping=0.0, angularDamping=0.0,
+            )
+        p.changeDynamics(self.body, caster, lateralFriction=0.0, spinningFriction=0.0, rollingFriction=0.0)
+        p.changeDynamics(self.body, -1, linearDamping=0.0, angularDamping=0.0)
+        self.set_wheel_rates(0.0, 0.0)
 
     def set_wheel_rates(self, left: float, right: float) -> None:
         """Velocity-controlled wheel motors, torque-limited (rad/s)."""
@@ -110,10 +152,6 @@ class Physics:
             targetVelocities=[left, right],
             forces=[self.robot.wheel_torque_limit] * 2,
         )
-
-    def step(self, steps: int) -> None:
-        for _ in range(steps):
-            self._p.stepSimulation()
 
     def wheel_states(self) -> tuple[list[float], list[float]]:
         """(positions rad, velocities rad/s) of (left, right)."""
@@ -129,12 +167,13 @@ class Physics:
         return x, y, yaw, vx * math.cos(yaw) + vy * math.sin(yaw), wz
 
     def contacts(self) -> list[str]:
-        """The names of what touches the robot now, the ground aside (sorted)."""
-        touching = {point[2] for point in self._p.getContactPoints(bodyA=self.body)} - {self.plane, self.body}
-        return sorted(self._box_names.get(body, f"body {body}") for body in touching)
+        """The names of what touches the robot now (boxes, other robots), the ground aside (sorted)."""
+        touching = {point[2] for point in self._p.getContactPoints(bodyA=self.body)} - {self._plane, self.body}
+        return sorted(self._names.get(body, f"body {body}") for body in touching)
 
     def place(self, x: float, y: float, theta: float) -> None:
-        """Teleport the robot, at rest; wheel encoder angles keep their values."""
+        """Teleport the robot, at rest; wheel encoder angles keep their values (the world
+        settles after: `Physics.place`)."""
         quat = self._p.getQuaternionFromEuler((0, 0, theta))
         link_to_com = self._p.invertTransform(*self._com_to_link)
         com_pos, com_orn = self._p.multiplyTransforms((x, y, self._mean_radius), quat, *link_to_com)
@@ -144,11 +183,6 @@ class Physics:
         for wheel, angle in zip(self.wheels, positions, strict=True):
             self._p.resetJointState(self.body, wheel, angle, 0.0)
         self.set_wheel_rates(0.0, 0.0)
-        self.settle()
-
-    def close(self) -> None:
-        if pybullet.isConnected(self.client):
-            pybullet.disconnect(self.client)
 
 
 class _Bound:

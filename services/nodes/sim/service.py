@@ -14,6 +14,11 @@ scheduled for that stamp, else the latest `cmd/wheels`. Pacing:
 How imperfect the robot is (`--realism ideal|lab|rough|FILE.toml`, services/nodes/sim/
 realism.py): encoder counts, non-systematic slip in what the encoders report, motor rate
 noise; seeded, restarted with every fresh physics world. The truth stays exact.
+Several robots (`--robots a,b,c` or `--robots 3`) share one world and one clock: each
+has its own prefix `wheelmesh/<robot>/`, its own true geometry (`--true-separation b:0.34`)
+and start (shared/contract/course.py `start_poses`), its own streams, queries and random
+streams; they collide with each other and the boxes (contacts name what touches each);
+the lockstep barrier holds every robot's participants.
 All PyBullet calls and all query answers happen on this one thread.
 """
 
@@ -31,8 +36,8 @@ import msgspec
 from services.nodes.sim.physics import Physics
 from services.nodes.sim.realism import Imperfections
 from services.nodes.sim.robot import TrueRobot
-from shared.contract.course import COURSE_CORNERS, DEFAULT_WORLD, WORLDS
-from shared.contract.keys import Keys
+from shared.contract.course import COURSE_CORNERS, DEFAULT_WORLD, WORLDS, start_poses
+from shared.contract.keys import Keys, robot_names
 from shared.contract.messages import (
     Clock,
     GroundTruth,
@@ -138,16 +143,19 @@ class SecondSimulator(RuntimeError):
 
 @dataclass(frozen=True)
 class OtherSim:
-    """Another simulator's token appeared for our robot (its epoch)."""
+    """Another simulator's token appeared for one of our robots (its epoch)."""
 
     epoch: int
+    robot: str
 
 
 @dataclass(frozen=True)
 class ParticipantChange:
-    """A lockstep participant's liveliness token appeared or vanished."""
+    """A lockstep participant's liveliness token appeared or vanished (its barrier name,
+    the index of its robot)."""
 
     name: str
+    robot: int
     alive: bool
 
 
@@ -183,11 +191,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="m^2 per m: variance of a wheel's measured travel per metre rolled")
     noise.add_argument("--motor-noise", type=float, default=None, help="relative std of a motor's rate, per tick")
     noise.add_argument("--noise-seed", type=int, default=None, help="seed of the random streams")
-    truth = parser.add_argument_group("the robot's true geometry (never read by the estimators)")
-    truth.add_argument("--true-radius-left", type=float, default=NOMINAL_RADIUS, help="m")
-    truth.add_argument("--true-radius-right", type=float, default=NOMINAL_RADIUS, help="m")
-    truth.add_argument("--true-separation", type=float, default=NOMINAL_SEPARATION, help="m")
-    truth.add_argument("--wheel-torque-limit", type=float, default=TrueRobot.wheel_torque_limit, help="N m")
+    sim.add_argument("--robots", default=None, metavar="N|A,B,...",
+                     help="several robots in one world: a count (<robot>1 ... <robot>N) or names; each under its "
+                          "own prefix wheelmesh/<name>/, starting at its own corner of the course (default: --robot "
+                          "alone)")
+    truth = parser.add_argument_group(
+        "the robots' true geometry (never read by the estimators); [ROBOT:]VALUE, repeatable: without ROBOT for "
+        "every robot, e.g. --true-separation 0.33 --true-separation b:0.34")
+    for flag, default, unit in (("--true-radius-left", NOMINAL_RADIUS, "m"),
+                                ("--true-radius-right", NOMINAL_RADIUS, "m"),
+                                ("--true-separation", NOMINAL_SEPARATION, "m"),
+                                ("--wheel-torque-limit", TrueRobot.wheel_torque_limit, "N m")):
+        truth.add_argument(flag, action="append", default=[], metavar="[ROBOT:]VALUE",
+                           help=f"{unit} (default {default:g})")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -195,25 +211,30 @@ def run(args: argparse.Namespace) -> int:
                     lockstep=args.lockstep, lockstep_timeout_s=args.lockstep_timeout,
                     command_timeout_s=args.command_timeout, batch_ticks=args.batch)
     pacing.validate()
-    robot = TrueRobot(radius_left=args.true_radius_left, radius_right=args.true_radius_right,
-                      separation=args.true_separation, wheel_torque_limit=args.wheel_torque_limit)
     try:
-        robot.validate()
+        names = robot_names(args.robots, args.robot)
+        starts = start_poses(args.world, len(names))
     except ValueError as exc:
-        raise ConfigError(f"true robot: {exc}") from exc
+        raise ConfigError(str(exc)) from exc
+    robots = true_robots(args, names)
     limits = WheelLimits(args.max_wheel_rate, args.max_wheel_acceleration)
     try:
         limits.validate()
     except ValueError as exc:
         raise ConfigError(str(exc)) from exc
     realism = realism_from_args(args)
+    args.robot = names[0]  # the session's own keys: the first robot's
+    fleet = [Keys(name) for name in names]
     with ServiceContext(args, "sim", hub=True) as ctx:
-        running = ctx.bus.tokens(ctx.keys.sims)
-        if running:
-            raise ConfigError(f"another simulator already serves robot {args.robot!r} ({running[0]}); "
-                              "give this one another --robot")
-        simulator = Simulator(ctx.bus, ctx.keys, ctx.stop, pacing,
-                              lambda: Physics(robot, physics_hz=pacing.physics_hz, gui=args.gui, world=args.world),
+        for keys in fleet:
+            running = ctx.bus.tokens(keys.sims)
+            if running:
+                raise ConfigError(f"another simulator already serves robot {keys.robot!r} ({running[0]}); "
+                                  "give this one another --robot")
+        poses = [(start.x, start.y, start.theta) for start in starts]
+        simulator = Simulator(ctx.bus, fleet, ctx.stop, pacing,
+                              lambda: Physics(robots, physics_hz=pacing.physics_hz, gui=args.gui, world=args.world,
+                                              names=names, starts=poses),
                               world=args.world, limits=limits, realism=realism)
         try:
             simulator.run()
@@ -223,6 +244,34 @@ def run(args: argparse.Namespace) -> int:
         finally:
             simulator.physics.close()
     return 0
+
+
+def true_robots(args: argparse.Namespace, names: list[str]) -> list[TrueRobot]:
+    """Each robot's true geometry from the `--true-*` flags ([ROBOT:]VALUE: the later wins)."""
+    fields = {"radius_left": args.true_radius_left, "radius_right": args.true_radius_right,
+              "separation": args.true_separation, "wheel_torque_limit": args.wheel_torque_limit}
+    values: dict[str, dict[str, float]] = {name: {} for name in names}
+    for field_name, given in fields.items():
+        flag = "--" + ("true-" if field_name != "wheel_torque_limit" else "") + field_name.replace("_", "-")
+        for item in given:
+            robot, _, text = item.rpartition(":")
+            if robot and robot not in values:
+                raise ConfigError(f"{flag} {item}: no robot {robot!r} (robots: {', '.join(names)})")
+            try:
+                value = float(text)
+            except ValueError:
+                raise ConfigError(f"{flag} {item}: {text!r} is not a number") from None
+            for name in [robot] if robot else names:
+                values[name][field_name] = value
+    robots = []
+    for name in names:
+        robot = TrueRobot(**values[name])
+        try:
+            robot.validate()
+        except ValueError as exc:
+            raise ConfigError(f"true robot {name}: {exc}") from exc
+        robots.append(robot)
+    return robots
 
 
 def realism_from_args(args: argparse.Namespace) -> Realism:
@@ -239,56 +288,96 @@ def realism_from_args(args: argparse.Namespace) -> Realism:
     return realism
 
 
+class SimRobot:
+    """One robot of the world as the mesh sees it: its keys, the commands it takes (a
+    schedule from its commanding participant, else its latest `cmd/wheels`), what its
+    encoders measure, and the rows it publishes."""
+
+    def __init__(self, index: int, keys: Keys, bus: Bus, joints: list[str], imperfections: Imperfections):
+        self.index = index
+        self.keys = keys
+        self.joint_names = joints
+        self.imperfections = imperfections
+        self.command = WheelCommand(left=0.0, right=0.0)
+        self.command_received_ns: int | None = None
+        self.command_stamp_ns = -1  # the newest stamp a received cmd/wheels carried
+        self.schedule = CommandSchedule()
+        self.commanders: set[str] = set()  # participants whose promises carry commands
+        self.rows = _Rows()
+        self.history = BatchHistory(StateBatch)  # the recent batches, for `sim/history`
+        self.newest: tuple | None = None  # the newest row, for publishing it again
+        self.applied = (0.0, 0.0)  # the wheel rates of the step that ends at the next row
+        self.state_pub = bus.publisher(keys.state)
+        self.clock_pub = bus.publisher(keys.clock)
+        self.joint_pub = bus.publisher(keys.joint_states)
+        self.truth_pub = bus.publisher(keys.ground_truth)
+
+    @property
+    def name(self) -> str:
+        return self.keys.robot
+
+    def stand_still(self) -> None:
+        """Placed at rest: no command in force, none being ramped."""
+        self.command = WheelCommand(left=0.0, right=0.0)
+        self.applied = (0.0, 0.0)
+
+
 class Simulator(Node):
-    def __init__(self, bus: Bus, keys: Keys, stop: threading.Event, pacing: Pacing,
+    """The world's clock and physics, one `SimRobot` per robot. In a world of one the
+    lockstep participants are named as they call themselves (`controller`); in a fleet,
+    by robot (`a/controller`), and the barrier covers them all."""
+
+    def __init__(self, bus: Bus, keys: Keys | list[Keys], stop: threading.Event, pacing: Pacing,
                  new_physics: Callable[[], Physics], *, world: str = DEFAULT_WORLD,
                  limits: WheelLimits | None = None, realism: Realism | None = None):
-        super().__init__("sim", bus, keys, stop)
+        fleet = [keys] if isinstance(keys, Keys) else list(keys)
+        super().__init__("sim", bus, fleet[0], stop)
         self.pacing = pacing
         self.timebase = pacing.timebase
         self.limits = limits or WheelLimits()
         self.world = world
         self.new_physics = new_physics
         self.physics = new_physics()
-        robot = self.physics.robot
-        self.imperfections = Imperfections(realism or Realism(), (robot.radius_left, robot.radius_right))
-        self.joint_names = list(robot.joints)
+        if len(self.physics.robots) != len(fleet):
+            raise ValueError(f"{len(fleet)} robot names for a world of {len(self.physics.robots)} robots")
         self.command_timeout_ns = int(pacing.command_timeout_s * 1e9)
 
         self.epoch = time.time_ns()  # this run of the sim (see StateBatch.epoch)
         self.tick = 0
         self.steps = 0
-        self.command = WheelCommand(left=0.0, right=0.0)
-        self.command_received_ns: int | None = None
-        self.command_stamp_ns = -1  # the newest stamp a received cmd/wheels carried
         self.barrier = LockstepBarrier()
-        self.schedule = CommandSchedule()
-        self.commanders: set[str] = set()  # participants whose promises carry commands
         self.early: dict[str, Horizon] = {}  # promises that came before their participant's token
         self.wake: dict[str, int] = {}  # participant -> the stamp whose state it wants as soon as it is there
-        self.rows = _Rows()
-        self.history = BatchHistory(StateBatch)  # the recent batches, for `sim/history`
-        self.newest: tuple | None = None  # the newest row, for publishing it again
-        self.applied = (0.0, 0.0)  # the wheel rates of the step that ends at the next row
-        self.record()  # tick 0, published when the loop starts
+        realism = realism or Realism()
+        self.robots: list[SimRobot] = []
+        for index, (robot_keys, body) in enumerate(zip(fleet, self.physics.robots, strict=True)):
+            # Each robot its own random streams: the seed's for the first (a world of one
+            # is what it always was), the next seeds for the others.
+            noise = Imperfections(msgspec.structs.replace(realism, seed=realism.seed + index),
+                                  (body.robot.radius_left, body.robot.radius_right))
+            self.robots.append(SimRobot(index, robot_keys, bus, list(body.robot.joints), noise))
+        self.by_prefix = {robot.keys.prefix: robot for robot in self.robots}
+        for robot in self.robots:
+            self.record(robot)  # tick 0, published when the loop starts
 
-        self.state_pub = bus.publisher(keys.state)
-        self.clock_pub = bus.publisher(keys.clock)
-        self.joint_pub = bus.publisher(keys.joint_states)
-        self.truth_pub = bus.publisher(keys.ground_truth)
-        self.subscribe(keys.cmd_wheels, WheelCommand, self._on_command)
-        self.subscribe_keyed(keys.lockstep_horizons, Horizon, self._on_horizon)
         self.on(ParticipantChange, self._on_participant)
-        self.serve(keys.sim_info, None, self._info)
-        self.serve(keys.sim_reset, ResetRequest, self._reset)
-        self.serve(keys.sim_history, HistoryRequest, self.history.answer)
-        self.serve_stats()
-        bus.watch_tokens(keys.lockstep_participants, lambda key, alive: self.inbox.put(
-            ParticipantChange(key.rsplit("/", 1)[-1], alive)))
         self.on(OtherSim, self._on_other_sim)
-        bus.watch_tokens(keys.sims, lambda key, alive: self.inbox.put(OtherSim(int(key.rsplit("/", 1)[-1])))
-                         if alive and key != keys.sim_alive(self.epoch) else None)
-        bus.declare_token(keys.sim_alive(self.epoch))
+        for robot in self.robots:
+            k = robot.keys
+            self.subscribe_keyed(k.cmd_wheels, WheelCommand, self._on_command)
+            self.subscribe_keyed(k.lockstep_horizons, Horizon, self._on_horizon)
+            self.serve(k.sim_info, None, lambda _request, robot=robot: self._info(robot))
+            self.serve(k.sim_reset, ResetRequest, lambda request, robot=robot: self._reset(robot, request))
+            self.serve(k.sim_history, HistoryRequest, robot.history.answer)
+            self.serve(k.stats(self.name), None, self._stats)
+            bus.watch_tokens(k.lockstep_participants, lambda key, alive, robot=robot: self.inbox.put(
+                ParticipantChange(self._participant(robot, key.rsplit("/", 1)[-1]), robot.index, alive)))
+            bus.watch_tokens(k.sims, lambda key, alive, k=k: self.inbox.put(
+                OtherSim(int(key.rsplit("/", 1)[-1]), k.robot)) if alive and key != k.sim_alive(self.epoch) else None)
+            bus.declare_token(k.sim_alive(self.epoch))
+
+    def _participant(self, robot: SimRobot, name: str) -> str:
+        return name if len(self.robots) == 1 else f"{robot.name}/{name}"
 
     # -- time --------------------------------------------------------------------------
 
@@ -298,8 +387,9 @@ class Simulator(Node):
 
     def run(self) -> None:
         p = self.pacing
-        self.log.info("running: %g Hz physics, %g Hz control, %s, batches of up to %d ticks",
-                      p.physics_hz, p.control_hz, p.describe(), p.batch_ticks)
+        self.log.info("running: %g Hz physics, %g Hz control, %s, batches of up to %d ticks; robots %s",
+                      p.physics_hz, p.control_hz, p.describe(), p.batch_ticks,
+                      ", ".join(robot.name for robot in self.robots))
         wall_start = time.monotonic()
         self.flush()
         while not self.stop.is_set():
@@ -319,15 +409,17 @@ class Simulator(Node):
         self.log.info("stopped at tick %d, sim time %.3f s", self.tick, self.stamp_ns * 1e-9)
 
     def advance(self) -> None:
-        """One control period: apply the command, step the physics, record the new state
+        """One control period: apply the commands, step the physics, record the new state
         (published when the batch is full or the sim is about to wait)."""
-        self._apply_command()
+        for robot in self.robots:
+            self._apply_command(robot)
         steps = self.timebase.steps_per_tick
         self.physics.step(steps)
         self.steps += steps
         self.tick += 1
-        self.record()
-        if len(self.rows) >= self.pacing.batch_ticks or self._woken():
+        for robot in self.robots:
+            self.record(robot)
+        if len(self.robots[0].rows) >= self.pacing.batch_ticks or self._woken():
             self.flush()
 
     def _woken(self) -> bool:
@@ -372,7 +464,12 @@ class Simulator(Node):
 
     # -- inputs ------------------------------------------------------------------------
 
-    def _on_command(self, command: WheelCommand) -> None:
+    def _robot_of(self, key: str) -> SimRobot:
+        """The robot a key of ours belongs to (we subscribe under our robots' prefixes only)."""
+        return self.by_prefix["/".join(key.split("/", 2)[:2])]
+
+    def _on_command(self, key: str, command: WheelCommand) -> None:
+        robot = self._robot_of(key)
         if not (math.isfinite(command.left) and math.isfinite(command.right)):
             self.bus.count_malformed("cmd/wheels (non-finite)", f"rates ({command.left}, {command.right}) refused")
             return
@@ -383,13 +480,15 @@ class Simulator(Node):
             self.bus.count_malformed("cmd/wheels (stamp outside the window)",
                                      f"stamped {stamp * 1e-9:.3f} s at sim time {self.stamp_ns * 1e-9:.3f} s: refused")
             return
-        if stamp >= self.command_stamp_ns:  # a late command for an older tick must not win
-            self.command = command
-            self.command_stamp_ns = stamp
-            self.command_received_ns = self.stamp_ns
+        if stamp >= robot.command_stamp_ns:  # a late command for an older tick must not win
+            robot.command = command
+            robot.command_stamp_ns = stamp
+            robot.command_received_ns = self.stamp_ns
 
     def _on_horizon(self, key: str, horizon: Horizon) -> None:
-        name = key.rsplit("/", 1)[-1]  # the sender is named by its key, not its payload
+        robot = self._robot_of(key)
+        # The sender is named by its key, not its payload.
+        name = self._participant(robot, key.rsplit("/", 1)[-1])
         if name not in self.barrier.until:
             # Zenoh keeps order per key, not across keys: a promise can overtake the token
             # it follows. Keep the newest until the token comes (a stranger's never counts).
@@ -399,8 +498,8 @@ class Simulator(Node):
             self.bus.count_malformed(f"{key} (non-finite rates)", f"a promise of {name} refused whole")
             return
         if horizon.commands:
-            self.schedule.add([(c.start_ns, c.left, c.right) for c in horizon.commands], horizon.until_ns)
-            self.commanders.add(name)
+            robot.schedule.add([(c.start_ns, c.left, c.right) for c in horizon.commands], horizon.until_ns)
+            robot.commanders.add(name)
         if horizon.wake_ns is not None and horizon.wake_ns > self.stamp_ns:
             self.wake[name] = horizon.wake_ns
         self.barrier.promise(name, horizon.until_ns)
@@ -410,85 +509,91 @@ class Simulator(Node):
         (the larger epoch) stops, the older one goes on and says so."""
         if other.epoch > self.epoch:
             self.log.error("a second simulator (epoch %d) started for robot %r: it will stop", other.epoch,
-                           self.keys.robot)
+                           other.robot)
             return
-        raise SecondSimulator(f"another simulator (epoch {other.epoch}) already serves robot {self.keys.robot!r}: "
+        raise SecondSimulator(f"another simulator (epoch {other.epoch}) already serves robot {other.robot!r}: "
                               "stopping; give this one another --robot")
 
     def _on_participant(self, change: ParticipantChange) -> None:
+        robot = self.robots[change.robot]
         if change.alive and self.barrier.join(change.name):
             self.log.info("lockstep participant joined: %s", change.name)
             if change.name in self.early:
-                self._on_horizon(self.keys.lockstep_horizon(change.name), self.early.pop(change.name))
+                self._on_horizon(robot.keys.lockstep_horizon(change.name.rsplit("/", 1)[-1]),
+                                 self.early.pop(change.name))
             # It may have missed the current tick: publish it again (receivers skip a row
             # they already have).
             self.publish_again()
         elif not change.alive and self.barrier.leave(change.name):
             self.log.info("lockstep participant left: %s", change.name)
             self.wake.pop(change.name, None)
-            if change.name in self.commanders:
+            if change.name in robot.commanders:
                 # Its plan goes with it; the command in force runs into the timeout.
-                self.commanders.discard(change.name)
-                self.schedule.clear()
+                robot.commanders.discard(change.name)
+                robot.schedule.clear()
 
-    def _apply_command(self) -> None:
+    def _apply_command(self, robot: SimRobot) -> None:
         stamp = self.stamp_ns
-        scheduled = self.schedule.at(stamp)
+        scheduled = robot.schedule.at(stamp)
         if scheduled is not None:
-            self.command = WheelCommand(left=scheduled[0], right=scheduled[1], stamp_ns=stamp)
-            self.command_received_ns = stamp
-            self.schedule.forget_before(stamp)
-        command = self.command
+            robot.command = WheelCommand(left=scheduled[0], right=scheduled[1], stamp_ns=stamp)
+            robot.command_received_ns = stamp
+            robot.schedule.forget_before(stamp)
+        command = robot.command
         timed_out = self.command_timeout_ns and (
-            self.command_received_ns is None or stamp - self.command_received_ns > self.command_timeout_ns)
+            robot.command_received_ns is None or stamp - robot.command_received_ns > self.command_timeout_ns)
         if timed_out and (command.left != 0.0 or command.right != 0.0):
-            self.log.warning("no wheel command for %.2f s of sim time: stopping the wheels",
-                             self.command_timeout_ns * 1e-9)
-            self.command = command = WheelCommand(left=0.0, right=0.0)
-        self.applied = self.limits.apply(self.applied, (command.left, command.right),
-                                         self.timebase.steps_per_tick / self.pacing.physics_hz)
-        self.physics.set_wheel_rates(*self.imperfections.track(*self.applied))
+            self.log.warning("no wheel command for %.2f s of sim time: stopping the wheels of %s",
+                             self.command_timeout_ns * 1e-9, robot.name)
+            robot.command = command = WheelCommand(left=0.0, right=0.0)
+        robot.applied = self.limits.apply(robot.applied, (command.left, command.right),
+                                          self.timebase.steps_per_tick / self.pacing.physics_hz)
+        self.physics.robots[robot.index].set_wheel_rates(*robot.imperfections.track(*robot.applied))
 
     # -- outputs -----------------------------------------------------------------------
 
-    def record(self) -> None:
-        """The state at the current tick as a row of the next batch."""
-        true_positions, velocities = self.physics.wheel_states()
-        positions = self.imperfections.measure(true_positions)  # what the encoders report
-        x, y, theta, v, omega = self.physics.pose()
-        self.newest = (self.stamp_ns, self.tick, positions, velocities, (x, y, wrap_angle(theta), v, omega),
-                       self.applied, self.physics.contacts())
-        self.rows.add(*self.newest)
+    def record(self, robot: SimRobot) -> None:
+        """A robot's state at the current tick as a row of its next batch."""
+        body = self.physics.robots[robot.index]
+        true_positions, velocities = body.wheel_states()
+        positions = robot.imperfections.measure(true_positions)  # what the encoders report
+        x, y, theta, v, omega = body.pose()
+        robot.newest = (self.stamp_ns, self.tick, positions, velocities, (x, y, wrap_angle(theta), v, omega),
+                        robot.applied, body.contacts())
+        robot.rows.add(*robot.newest)
 
     def flush(self) -> None:
-        """Publish the pending rows as one batch, and the newest on the per-tick keys."""
-        if not len(self.rows):
-            return
-        batch = self.rows.batch(self.joint_names, self.epoch)
-        self.history.add(batch, self.state_pub.put(batch))
-        self.rows.clear()
-        self._publish_per_tick()
+        """Publish each robot's pending rows as one batch, and its newest on the per-tick keys."""
+        for robot in self.robots:
+            if not len(robot.rows):
+                continue
+            batch = robot.rows.batch(robot.joint_names, self.epoch)
+            robot.history.add(batch, robot.state_pub.put(batch))
+            robot.rows.clear()
+            self._publish_per_tick(robot)
 
     def publish_again(self) -> None:
-        """The newest row once more (for a newcomer, or a lost batch): with the rows still
+        """The newest rows once more (for a newcomer, or a lost batch): with the rows still
         pending, or else as a batch of one."""
-        if not len(self.rows):
-            self.rows.add(*self.newest)
+        for robot in self.robots:
+            if not len(robot.rows):
+                robot.rows.add(*robot.newest)
         self.flush()
 
-    def _publish_per_tick(self) -> None:
-        stamp, tick, positions, velocities, (x, y, theta, v, omega), _applied, contacts = self.newest
-        self.joint_pub.put(JointStates(stamp_ns=stamp, name=self.joint_names, position=positions, velocity=velocities))
-        self.truth_pub.put(GroundTruth(stamp_ns=stamp, x=x, y=y, theta=theta, v=v, omega=omega, contacts=contacts))
+    def _publish_per_tick(self, robot: SimRobot) -> None:
+        stamp, tick, positions, velocities, (x, y, theta, v, omega), _applied, contacts = robot.newest
+        robot.joint_pub.put(JointStates(stamp_ns=stamp, name=robot.joint_names, position=positions,
+                                        velocity=velocities))
+        robot.truth_pub.put(GroundTruth(stamp_ns=stamp, x=x, y=y, theta=theta, v=v, omega=omega, contacts=contacts))
         # Receivers match these by stamp: Zenoh does not keep order across keys.
-        self.clock_pub.put(Clock(stamp_ns=stamp, tick=tick, epoch=self.epoch))
+        robot.clock_pub.put(Clock(stamp_ns=stamp, tick=tick, epoch=self.epoch))
 
     # -- queries -----------------------------------------------------------------------
 
-    def _info(self, _request: None) -> SimInfo:
+    def _info(self, robot: SimRobot) -> SimInfo:
         p = self.pacing
         return SimInfo(
-            robot=self.keys.robot,
+            robot=robot.name,
             physics_hz=p.physics_hz,
             control_hz=p.control_hz,
             pacing=p.describe(),
@@ -498,22 +603,26 @@ class Simulator(Node):
             world=self.world,
             boxes=self.physics.boxes,
             course=COURSE_CORNERS,
-            joints=self.joint_names,
+            joints=robot.joint_names,
+            robots=[r.name for r in self.robots],
         )
 
-    def _reset(self, request: ResetRequest) -> ResetReply:
+    def _reset(self, robot: SimRobot, request: ResetRequest) -> ResetReply:
         if problem := reset_pose_problem(request):
             raise BadRequest(problem)
         if request.fresh_physics:
             # A new PyBullet world: no solver warm start or contact cache carries over,
             # so what follows is the same whatever ran before (deterministic missions).
-            # Its encoders restart at zero, bit for bit: reset the odometry with it.
+            # Every robot's encoders restart at zero, bit for bit, each robot at its start:
+            # reset their odometry with it.
             self.physics.close()
             self.physics = self.new_physics()
-            self.imperfections.restart()
-        self.physics.place(request.x, request.y, request.theta)
-        self.command = WheelCommand(left=0.0, right=0.0)
-        self.applied = (0.0, 0.0)  # placed at rest
-        self.log.info("robot placed at (%.3f, %.3f, %.3f)", request.x, request.y, request.theta)
-        x, y, theta, _v, _omega = self.physics.pose()
+            for each in self.robots:
+                each.imperfections.restart()
+                each.stand_still()
+        self.physics.place(robot.index, request.x, request.y, request.theta)
+        robot.stand_still()
+        self.log.info("robot %s placed at (%.3f, %.3f, %.3f)%s", robot.name, request.x, request.y, request.theta,
+                      " in a fresh world" if request.fresh_physics else "")
+        x, y, theta, _v, _omega = self.physics.robots[robot.index].pose()
         return ResetReply(stamp_ns=self.stamp_ns, x=x, y=y, theta=theta)
