@@ -70,7 +70,15 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(argv: list[str]) -> int:
     command = next((arg for arg in argv if not arg.startswith("-")), None)
-    parser = build_parser(command if command in COMMANDS else None)
+    # The command's modules load with SIGINT and SIGTERM held back: a signal inside a C
+    # extension's import (numpy's, pybullet's) surfaces as an ImportError traceback, not
+    # as the interrupt; held, it arrives once the import is done and stops us quietly.
+    held = {signal.SIGINT, signal.SIGTERM}
+    signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        parser = build_parser(command if command in COMMANDS else None)
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, held)
     args = parser.parse_args(argv)
     setup_logging(getattr(args, "log_level", None))
     # Zenoh's own log (Rust side): errors only unless RUST_LOG asks for more.

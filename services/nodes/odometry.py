@@ -76,6 +76,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="believed robot geometry: a calibration file or 'nominal' (default)")
     parser.add_argument("--checkpoint", type=Path, default=None, metavar="FILE",
                         help="keep the state here and continue from it when restarted")
+    parser.add_argument("--initial-pose", default=None, metavar="X,Y,THETA",
+                        help="where the robot starts, m and rad (default the origin; a fleet's robots start apart)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -83,11 +85,24 @@ def run(args: argparse.Namespace) -> int:
         params = load_params(args.params)
     except ParamsError as exc:
         raise ConfigError(str(exc)) from exc
+    initial = parse_pose(args.initial_pose) if args.initial_pose else ResetRequest()
     checkpoint = load_checkpoint(args.checkpoint) if args.checkpoint else None
     with ServiceContext(args, "odometry") as ctx:
         OdometryService(ctx.bus, ctx.keys, ctx.stop, params, checkpoint_path=args.checkpoint,
-                        resume=checkpoint).run()
+                        resume=checkpoint, initial=initial).run()
     return 0
+
+
+def parse_pose(text: str) -> ResetRequest:
+    """`X,Y,THETA` as a pose, checked as a reset's is."""
+    try:
+        x, y, theta = (float(value) for value in text.split(","))
+    except ValueError:
+        raise ConfigError(f"--initial-pose {text!r}: expected X,Y,THETA (m, m, rad)") from None
+    pose = ResetRequest(x=x, y=y, theta=theta)
+    if problem := reset_pose_problem(pose):
+        raise ConfigError(f"--initial-pose: {problem}")
+    return pose
 
 
 def load_checkpoint(path: Path) -> Checkpoint | None:
@@ -104,9 +119,13 @@ def load_checkpoint(path: Path) -> Checkpoint | None:
 
 class OdometryService(Node):
     def __init__(self, bus: Bus, keys: Keys, stop: threading.Event, params: RobotParams, *,
-                 checkpoint_path: Path | None = None, resume: Checkpoint | None = None):
+                 checkpoint_path: Path | None = None, resume: Checkpoint | None = None,
+                 initial: ResetRequest | None = None):
+        """`initial`: the pose it starts from (not used when it resumes from `resume`)."""
         super().__init__("odometry", bus, keys, stop)
         self.odometry = ArcOdometry(params.geometry, k_left=params.k_left, k_right=params.k_right)
+        if initial is not None:
+            self.odometry.reset(initial.x, initial.y, initial.theta)
         self.uncertain = params.k_left > 0.0 or params.k_right > 0.0  # a covariance is propagated
         self.latest: Odometry | None = None
         self.last_stamp_ns = -1  # the newest row integrated (or skipped by a reset)

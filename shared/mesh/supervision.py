@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 
+from shared.contract.course import DEFAULT_WORLD, WORLDS, start_poses
 from shared.contract.keys import DEFAULT_ROBOT, Keys, robot_names
 from shared.contract.messages import ServiceStats, SimInfo
 from shared.contract.params import ParamsError, load_params
@@ -120,6 +121,7 @@ class ServiceProcess:
 class MeshOptions:
     robot: str = DEFAULT_ROBOT
     robots: list[str] = field(default_factory=list)  # several robots in one world (empty: `robot` alone)
+    world: str = DEFAULT_WORLD
     endpoint: str = DEFAULT_ENDPOINT
     run_dir: Path = Path("runs")
     params: str | None = None
@@ -141,6 +143,9 @@ def add_mesh_arguments(parser: argparse.ArgumentParser, *, realtime_default: flo
     parser.add_argument("--robots", default=None, metavar="N|A,B,...",
                         help="several robots in one world: a count (<robot>1 ... <robot>N) or names; an odometry, "
                              "a controller, a marker recorder and an MCAP recorder per robot, one Rerun recorder")
+    parser.add_argument("--world", choices=sorted(WORLDS), default=DEFAULT_WORLD,
+                        help="the sim's world: boxes (the seed's course, room for 4 robots) or open (a floor, a lane "
+                             "per robot)")
     parser.add_argument("--endpoint", default=None,
                         help=f"where the simulator listens and the others connect (default {DEFAULT_ENDPOINT}; "
                              f"with --secure {DEFAULT_SECURE_ENDPOINT})")
@@ -183,6 +188,7 @@ def mesh_options(args: argparse.Namespace) -> MeshOptions:
             raise ConfigError(str(exc)) from exc
     try:
         robots = robot_names(args.robots, args.robot)
+        start_poses(args.world, len(robots))  # room for them all
     except ValueError as exc:
         raise ConfigError(str(exc)) from exc
     if args.realtime_factor < 0:
@@ -200,7 +206,7 @@ def mesh_options(args: argparse.Namespace) -> MeshOptions:
         except ZenohConfigError as exc:
             raise ConfigError(str(exc)) from exc
     return MeshOptions(
-        robot=robots[0], robots=robots if len(robots) > 1 else [], endpoint=endpoint,
+        robot=robots[0], robots=robots if len(robots) > 1 else [], world=args.world, endpoint=endpoint,
         run_dir=args.run_dir or new_run_dir(), secure=args.secure,
         params=args.params, control_mode=args.control_mode, control_period=args.control_period,
         lockstep=args.pacing == "lockstep",
@@ -280,15 +286,17 @@ class ServiceMesh:
         robots = ["--robots", ",".join(keys.robot for keys in self.fleet)] if fleet else []
         commands: dict[str, tuple[Keys, list[str]]] = {
             "sim": (self.keys, ["sim", "--listen", o.endpoint, *pacing, *(["--gui"] if o.gui else []), *robots,
-                                *o.sim_args]),
+                                "--world", o.world, *o.sim_args]),
         }
-        for keys in self.fleet:
+        for keys, start in zip(self.fleet, start_poses(o.world, len(self.fleet)), strict=True):
             tag = f".{keys.robot}" if fleet else ""
+            # Each odometry starts where its robot does (the sim places it there).
+            initial = [f"--initial-pose={start.x!r},{start.y!r},{start.theta!r}"] if fleet else []
 
             def file(stem: str, suffix: str, tag=tag) -> str:
                 return str(o.run_dir / f"{stem}{tag}{suffix}")
 
-            commands[f"odometry{tag}"] = (keys, ["odometry", *connect, *params,
+            commands[f"odometry{tag}"] = (keys, ["odometry", *connect, *params, *initial,
                                                  "--checkpoint", file("odometry", ".checkpoint")])
             commands[f"controller{tag}"] = (keys, ["controller", *connect, *params, "--mode", o.control_mode, *(
                 [] if o.control_period is None else ["--control-period", str(o.control_period)])])

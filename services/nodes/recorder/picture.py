@@ -1,10 +1,10 @@
 """A static picture of a run for people without the viewer (matplotlib, Agg backend).
 
 Left: the course from above in metres, the boxes labelled, the true trajectory (green)
-under the odometry estimate (orange, dashed), the markers recorded after each drive at
-their odometry poses, and an inset on the start corner, where the two separate (the
-whole-course scale cannot show a few millimetres). Right: per lap, the odometry error
-and the true robot's distance from its start. The title names the run, the mode, the
+under the odometry estimate (orange, dashed; a fleet: each robot in its colours), the
+markers recorded after each drive at their odometry poses, and an inset on the start
+corner, where the two separate (the whole-course scale cannot show a few millimetres).
+Right: per lap, the odometry error and the true robot's distance from its start. The title names the run, the mode, the
 laps and the final figures.
 """
 
@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import NamedTuple
 
 import matplotlib
 
@@ -51,38 +52,49 @@ def _mission_ends(markers: list[Marker]) -> tuple[Marker, Marker] | None:
     return None if start is None or end is None else (start, end)
 
 
-def draw_trajectories(
-    path: Path,
-    true_path: list[tuple[float, float]],
-    estimated_path: list[tuple[float, float]],
-    markers: list[Marker],
-    info: SimInfo | None,
-    *,
-    run_id: str = "",
-    mode: str = "",
-) -> None:
-    laps = lap_figures(markers)
+class RobotPaths(NamedTuple):
+    """One robot's part of the picture."""
+
+    name: str
+    true_path: list[tuple[float, float]]
+    estimated_path: list[tuple[float, float]]
+    markers: list[Marker]
+    true_color: tuple[int, int, int] = TRUE_COLOR
+    estimated_color: tuple[int, int, int] = ESTIMATED_COLOR
+
+
+def draw_trajectories(path: Path, robots: list[RobotPaths], info: SimInfo | None, *, run_id: str = "",
+                      mode: str = "") -> None:
+    """The picture of one robot's run, or of a fleet's (every robot in its colours, the
+    inset on the first robot's start)."""
+    fleet = len(robots) > 1
     figure, (course, per_lap) = plt.subplots(1, 2, figsize=(14, 7), gridspec_kw={"width_ratios": [3, 2]})
-    _draw_course(course, true_path, estimated_path, markers, info)
-    _draw_laps(per_lap, laps)
+    _draw_course(course, robots, info)
+    _draw_laps(per_lap, robots)
     title = f"wheelmesh run {run_id}" if run_id else "wheelmesh run"
+    if fleet:
+        title += f" - {len(robots)} robots"
     if mode:
         title += f" - {mode}"
+    laps = max((len(lap_figures(robot.markers)) for robot in robots), default=0)
     if laps:
-        title += f", {len(laps)} lap{'s' if len(laps) != 1 else ''}"
-    ends = _mission_ends(markers)
-    if ends is not None:
-        start, end = ends
-        title += (f"\nrobot ended {math.hypot(end.truth.x - start.truth.x, end.truth.y - start.truth.y):.4f} m "
-                  f"from its start; odometry ended {math.hypot(end.odom.x - end.truth.x, end.odom.y - end.truth.y):.4f}"
-                  " m from the truth")
-    figure.suptitle(title)
+        title += f", {laps} lap{'s' if laps != 1 else ''}"
+    for robot in robots:
+        ends = _mission_ends(robot.markers)
+        if ends is not None:
+            start, end = ends
+            title += (f"\n{robot.name + ': ' if fleet else ''}robot ended "
+                      f"{math.hypot(end.truth.x - start.truth.x, end.truth.y - start.truth.y):.4f} m from its start; "
+                      f"odometry ended {math.hypot(end.odom.x - end.truth.x, end.odom.y - end.truth.y):.4f}"
+                      " m from the truth")
+    figure.suptitle(title, fontsize=10 if fleet else 12)
     figure.tight_layout()
     figure.savefig(path, dpi=100)
     plt.close(figure)
 
 
-def _draw_course(axes, true_path, estimated_path, markers: list[Marker], info: SimInfo | None) -> None:
+def _draw_course(axes, robots: list[RobotPaths], info: SimInfo | None) -> None:
+    fleet = len(robots) > 1
     if info is not None:
         for box in info.boxes:
             (cx, cy, _), (sx, sy, _) = box.center, box.size
@@ -90,15 +102,20 @@ def _draw_course(axes, true_path, estimated_path, markers: list[Marker], info: S
             axes.annotate(box.name, (cx, cy), ha="center", va="center", fontsize=8)
         corners = list(info.course) + list(info.course[:1])
         axes.plot(*zip(*corners, strict=True), color="0.6", linestyle=":", linewidth=1, label="course")
-    for target, widths in ((axes, (2.5, 1.2)), (_inset(axes, true_path), (1.0, 0.7))):
-        if target is None:
-            continue
-        if true_path:
-            target.plot(*zip(*true_path, strict=True), color=_rgb(TRUE_COLOR), linewidth=widths[0], label="truth")
-        if estimated_path:
-            target.plot(*zip(*estimated_path, strict=True), color=_rgb(ESTIMATED_COLOR), linewidth=widths[1],
-                        linestyle="--", label="odometry estimate")
-    drives = [m for m in markers if m.odom is not None and m.label not in (START_LABEL, END_LABEL)]
+    inset = _inset(axes, robots[0].true_path if robots else [])
+    for robot in robots:
+        who = f"{robot.name}: " if fleet else ""
+        for target, widths in ((axes, (2.5, 1.2)), (inset, (1.0, 0.7))):
+            if target is None:
+                continue
+            if robot.true_path:
+                target.plot(*zip(*robot.true_path, strict=True), color=_rgb(robot.true_color), linewidth=widths[0],
+                            label=f"{who}truth")
+            if robot.estimated_path:
+                target.plot(*zip(*robot.estimated_path, strict=True), color=_rgb(robot.estimated_color),
+                            linewidth=widths[1], linestyle="--", label=f"{who}odometry estimate")
+    drives = [m for robot in robots for m in robot.markers
+              if m.odom is not None and m.label not in (START_LABEL, END_LABEL)]
     if drives:
         axes.scatter([m.odom.x for m in drives], [m.odom.y for m in drives], s=14, color=_rgb(MARKER_COLOR),
                      zorder=3, label=f"markers after each drive ({len(drives)}, at odometry)")
@@ -106,7 +123,7 @@ def _draw_course(axes, true_path, estimated_path, markers: list[Marker], info: S
     axes.set_xlabel("x (m)")
     axes.set_ylabel("y (m)")
     axes.grid(True, linewidth=0.3)
-    axes.legend(loc="upper center", bbox_to_anchor=(0.5, -0.09), ncol=2, fontsize=8)
+    axes.legend(loc="upper center", bbox_to_anchor=(0.5, -0.09), ncol=4 if fleet else 2, fontsize=8)
     axes.set_title("the course from above")
 
 
@@ -126,18 +143,26 @@ def _inset(axes, true_path):
     return inset
 
 
-def _draw_laps(axes, laps: list[tuple[int, float, float]]) -> None:
+def _draw_laps(axes, robots: list[RobotPaths]) -> None:
     axes.set_title("at the end of each lap")
     axes.set_xlabel("lap")
     axes.set_ylabel("mm")
-    if not laps:
+    fleet = len(robots) > 1
+    numbers = set()
+    for robot in robots:
+        laps = lap_figures(robot.markers)
+        if not laps:
+            continue
+        who = f"{robot.name}: " if fleet else ""
+        lap_numbers = [lap for lap, _, _ in laps]
+        numbers |= set(lap_numbers)
+        axes.plot(lap_numbers, [error * 1000 for _, error, _ in laps], marker="o", color=_rgb(robot.estimated_color),
+                  label=f"{who}odometry error")
+        axes.plot(lap_numbers, [distance * 1000 for _, _, distance in laps], marker="s",
+                  color=_rgb(robot.true_color), label=f"{who}true robot's distance from its start")
+    if not numbers:
         axes.text(0.5, 0.5, "no lap completed", ha="center", va="center", transform=axes.transAxes)
         return
-    numbers = [lap for lap, _, _ in laps]
-    axes.plot(numbers, [error * 1000 for _, error, _ in laps], marker="o", color=_rgb(ESTIMATED_COLOR),
-              label="odometry error")
-    axes.plot(numbers, [distance * 1000 for _, _, distance in laps], marker="s", color=_rgb(TRUE_COLOR),
-              label="true robot's distance from its start")
-    axes.set_xticks(numbers)
+    axes.set_xticks(sorted(numbers))
     axes.grid(True, linewidth=0.3)
     axes.legend(fontsize=8)

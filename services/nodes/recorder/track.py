@@ -1,0 +1,380 @@
+"""One robot's streams in the recording: its rows buffered as columns, the rows it missed
+fetched from the histories, its odometry error, its markers, laps and controller state.
+
+A `RobotTrack` writes only under its robot's entities (`RobotScene`); the recorder node
+(service.py) owns the recording, routes each sample to its robot's track and sends the
+buffered columns to Rerun every half second.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import rerun as rr
+
+from services.nodes.recorder.picture import lap_figures
+from services.nodes.recorder.scene import (
+    MARKER_COLOR,
+    TICK_TIMELINE,
+    TIMELINE,
+    TRAJECTORY_HEIGHT,
+    RobotScene,
+    log_estimate_frames,
+)
+from shared.contract.course import parse_leg_label
+from shared.contract.keys import Keys
+from shared.contract.messages import (
+    BASE_FRAME,
+    ODOM_FRAME,
+    ControllerStatus,
+    Marker,
+    OdometryBatch,
+    StateBatch,
+    Transform,
+    rows_after,
+)
+from shared.core.figures import heading_error, position_error
+from shared.core.history import StampedHistory
+from shared.mesh.batch_history import HISTORY_ROWS, fetch_history
+from shared.mesh.bus import Bus, RequestError
+
+GAP_RETRY_S = 1.0  # wall s between attempts to fetch missed rows (our link may still be coming back)
+GAP_GIVE_UP_S = 60.0
+# Poses kept per stream to pair truth and estimate by stamp: as many as a history fetch
+# can bring at once (a late recorder catches up on minutes of both).
+ERROR_HISTORY = HISTORY_ROWS
+STRIP_NS = 1_000_000_000  # a trajectory is sent as one strip per second of sim time,
+STRIP_EVERY = 6  # of every 6th pose (10 Hz, 15 mm apart at full speed: a line; every pose is in the transforms)
+CHI2_2DOF_95 = 5.991  # the 95 % quantile of chi-square with 2 degrees of freedom: the ellipse's scale
+ELLIPSE_POINTS = 48
+WHEEL_EVERY_TICKS = 6  # the wheels' drawn rotation at 10 Hz: a picture, not a measurement
+
+
+@dataclass
+class Columns:
+    """Rows waiting to be sent for one entity: sim stamps and per-component values, kept as
+    plain lists and turned into arrays once per flush (batches can be a few rows long)."""
+
+    stamps: list[int] = field(default_factory=list)
+    values: dict[str, list] = field(default_factory=dict)
+
+    def add(self, stamp_ns: int, **values) -> None:
+        self.stamps.append(stamp_ns)
+        for name, value in values.items():
+            self.values.setdefault(name, []).append(value)
+
+    def extend(self, stamps: list[int], **values: list) -> None:
+        self.stamps.extend(stamps)
+        for name, value in values.items():
+            self.values.setdefault(name, []).extend(value)
+
+    def take(self, count: int | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """The first `count` rows (all by default) as arrays, removed from the buffer."""
+        count = len(self.stamps) if count is None else count
+        stamps = np.asarray(self.stamps[:count], dtype=np.int64)
+        values = {name: np.asarray(column[:count], dtype=np.float64) for name, column in self.values.items()}
+        del self.stamps[:count]
+        for column in self.values.values():
+            del column[:count]
+        return stamps, values
+
+
+@dataclass(frozen=True)
+class _Gap:
+    """Rows missed: state after `after_state_ns` (tick `after_tick`; None: the recorder's
+    first batch, nothing recorded before) and before `before_ns`, odometry after
+    `after_odom_ns`."""
+
+    after_state_ns: int
+    after_tick: int | None
+    after_odom_ns: int
+    before_ns: int
+    since: float  # wall clock (time.monotonic()) it was noticed
+
+
+class Recording:
+    """What the tracks share: the stream, the columns waiting per entity, the timelines."""
+
+    def __init__(self, rec: rr.RecordingStream):
+        self.rec = rec
+        self.pending: dict[str, Columns] = {}
+        self.control_hz: float | None = None  # from sim/info: the tick timeline needs it
+
+    def columns(self, entity: str) -> Columns:
+        columns = self.pending.get(entity)
+        if columns is None:
+            columns = self.pending[entity] = Columns()
+        return columns
+
+    def set_time(self, stamp_ns: int) -> None:
+        """The time of the next `log` call (single events; rows go out as columns)."""
+        self.rec.set_time(TIMELINE, duration=np.timedelta64(stamp_ns, "ns"))
+        if self.control_hz is not None:
+            self.rec.set_time(TICK_TIMELINE, sequence=round(stamp_ns * self.control_hz * 1e-9))
+
+    def times(self, stamps: np.ndarray) -> list[rr.TimeColumn]:
+        times = [rr.TimeColumn(TIMELINE, duration=stamps.astype("timedelta64[ns]"))]
+        if self.control_hz is not None:
+            # Exact: a stamp is a whole number of physics steps, a tick a fixed number of them.
+            ticks = np.rint(stamps * (self.control_hz * 1e-9)).astype(np.int64)
+            times.append(rr.TimeColumn(TICK_TIMELINE, sequence=ticks))
+        return times
+
+
+class RobotTrack:
+    """One robot's part of the recording (see the module docstring)."""
+
+    def __init__(self, recording: Recording, bus: Bus, keys: Keys, scene: RobotScene, log: logging.Logger):
+        self.recording = recording
+        self.rec = recording.rec
+        self.bus = bus
+        self.keys = keys
+        self.scene = scene
+        self.log = log
+        self.strips: dict[str, Columns] = {"true": Columns(), "estimated": Columns()}  # points not yet in a strip
+        self.strip_ends: dict[str, tuple[float, float]] = {}  # the last point sent per trajectory
+        self.truth: StampedHistory[tuple[float, float, float]] = StampedHistory(ERROR_HISTORY)
+        self.odom: StampedHistory[tuple[float, float, float]] = StampedHistory(ERROR_HISTORY)
+        self.paths: dict[str, list[tuple[float, float]]] = {"true": [], "estimated": []}
+        self.markers: list[Marker] = []
+        self.laps_logged = 0  # laps whose figures are series already
+        self.last_action = ""
+        self.last_state_ns = -1  # the newest row of the sim's state recorded
+        self.last_tick: int | None = None  # its tick (a gap after it is fetched from the sim's history)
+        self.last_odom_ns = -1  # the newest odometry row recorded
+        self.epoch: int | None = None  # the sim run recorded
+        self.last_error: tuple[int, float, float] | None = None  # (stamp, m, rad) of odometry against truth
+        self.gap: _Gap | None = None  # rows missed, being fetched
+        self.backlog: list[StateBatch | OdometryBatch] | None = None  # what arrived meanwhile, in order
+        self.next_gap_try = 0.0
+        self.wheel_joints: dict[str, rr.urdf.UrdfJoint] = {}  # joint name -> the URDF's joint, once it is drawn
+        self.estimate_frames = (ODOM_FRAME, BASE_FRAME)  # until the transform names them
+        self.uncertainty: tuple | None = None  # the newest odometry covariance not drawn yet
+        self.mode = ""  # the controller's, from its status
+        log_estimate_frames(self.rec, scene, *self.estimate_frames)
+
+    # -- per message: buffer rows ---------------------------------------------------------
+
+    def _poses(self, role: str, entity: str, stamps: list[int], x: list[float], y: list[float],
+               theta: list[float]) -> None:
+        self.recording.columns(entity).extend(stamps, x=x, y=y, theta=theta)
+        self.strips[role].extend(stamps, x=x, y=y)
+        self.paths[role].extend(zip(x, y, strict=True))
+
+    def on_state(self, batch: StateBatch) -> None:
+        if batch.epoch != self.epoch:
+            if self.epoch is not None:  # a restarted sim: its time starts again at zero
+                self.log.warning("the simulator restarted (epoch %d): recording its rows from zero", batch.epoch)
+                self.last_state_ns, self.last_tick, self.last_odom_ns = -1, None, -1
+            self.epoch = batch.epoch
+        if self.backlog is not None:
+            self.backlog.append(batch)
+            return
+        fresh = [i for i, stamp in enumerate(batch.stamp_ns) if stamp > self.last_state_ns]
+        if not fresh:
+            return  # a tick published again
+        if self.last_tick is None or batch.tick[fresh[0]] > self.last_tick + 1:
+            # The first batch, or ticks missing (we were stopped, a link went down): what
+            # the sim and the odometry still have comes first; until it has come, newer
+            # batches wait in the backlog.
+            self.gap = _Gap(self.last_state_ns, self.last_tick, self.last_odom_ns, batch.stamp_ns[fresh[0]],
+                            since=time.monotonic())
+            self.backlog = [batch]
+            self.fill_gap()
+            return
+        self._record_state(batch)
+
+    def fill_gap(self) -> None:
+        gap = self.gap
+        try:
+            states = fetch_history(self.bus, self.keys.sim_history, StateBatch, gap.after_state_ns, gap.before_ns)
+            odometry = [] if gap.after_tick is None else fetch_history(self.bus, self.keys.odom_history, OdometryBatch,
+                                                          gap.after_odom_ns)
+        except RequestError as exc:
+            if time.monotonic() - gap.since < GAP_GIVE_UP_S:
+                self.log.info("rows missed before sim time %.3f s not fetched yet (%s): trying again",
+                              gap.before_ns * 1e-9, exc)
+                self.next_gap_try = time.monotonic() + GAP_RETRY_S
+                return
+            self.log.warning("could not fetch the rows missed before sim time %.3f s: %s", gap.before_ns * 1e-9, exc)
+            states, odometry = [], []
+        if states and gap.after_tick is not None and states[0].tick[0] > gap.after_tick + 1:
+            # The oldest row the sim still has is later than the gap's start.
+            self.bus.count_missed("state rows (beyond the sim's history)", states[0].tick[0] - gap.after_tick - 1)
+        for batch in states:
+            self._record_state(batch)
+        for batch in odometry:
+            self._record_odometry(batch)
+        self.log.info("caught up on %d state and %d odometry row(s) of %s before sim time %.3f s",
+                      sum(len(b.stamp_ns) for b in states), sum(len(b.stamp_ns) for b in odometry),
+                      self.keys.sim_history, gap.before_ns * 1e-9)
+        backlog, self.backlog, self.gap = self.backlog, None, None
+        first_tick = next(b for b in backlog if isinstance(b, StateBatch)).tick[0]
+        if self.last_tick is None or first_tick > self.last_tick + 1:
+            if gap.after_tick is not None:
+                self.bus.count_missed("state rows (beyond the sim's history)", first_tick - self.last_tick - 1)
+            self.last_tick = first_tick - 1  # recorded as a hole (or the start), not looked for again
+        for batch in backlog:
+            (self.on_state if isinstance(batch, StateBatch) else self.on_odometry)(batch)
+
+    def _record_state(self, batch: StateBatch) -> None:
+        fresh = [i for i, stamp in enumerate(batch.stamp_ns) if stamp > self.last_state_ns]
+        if not fresh:
+            return
+        self.last_state_ns, self.last_tick = batch.stamp_ns[-1], batch.tick[-1]
+        first = fresh[0]  # rows are in time order: the fresh ones are the last
+        stamps = batch.stamp_ns[first:]
+        x, y, theta = batch.x[first:], batch.y[first:], batch.theta[first:]
+        self._poses("true", self.scene.truth, stamps, x, y, theta)
+        for stamp, pose in zip(stamps, zip(x, y, theta, strict=True), strict=True):
+            self.truth.add(stamp, pose)
+            self._error(stamp)
+        self.recording.columns(self.scene.wheels).extend(  # the columns of RobotScene.series()
+            stamps, series=list(zip(batch.left_velocity[first:], batch.command_left[first:],
+                                    batch.right_velocity[first:], batch.command_right[first:], strict=True)))
+        drawn = [i for i in range(first, len(batch.tick)) if batch.tick[i] % WHEEL_EVERY_TICKS == 0]
+        for joint, positions in zip(batch.joints, (batch.left_position, batch.right_position), strict=True):
+            if joint in self.wheel_joints and drawn:
+                self.recording.columns(self.scene.wheel(joint)).extend([batch.stamp_ns[i] for i in drawn],
+                                                                       angle=[positions[i] for i in drawn])
+
+    def on_odometry(self, batch: OdometryBatch) -> None:
+        if self.backlog is not None:
+            self.backlog.append(batch)
+            return
+        if self.last_odom_ns < 0 and batch.stamp_ns[0] > 0:  # the first: what the odometry has from before
+            try:
+                for earlier in fetch_history(self.bus, self.keys.odom_history, OdometryBatch, -1, batch.stamp_ns[0]):
+                    self._record_odometry(earlier)
+            except RequestError as exc:
+                self.log.warning("no odometry history before sim time %.3f s: %s", batch.stamp_ns[0] * 1e-9, exc)
+        self._record_odometry(batch)
+
+    def _record_odometry(self, batch: OdometryBatch) -> None:
+        if batch.stamp_ns and batch.stamp_ns[0] <= self.last_odom_ns:  # fetched already, or an older run's
+            batch = rows_after([batch], self.last_odom_ns, len(batch.stamp_ns))
+            if not batch.stamp_ns:
+                return
+        self.last_odom_ns = batch.stamp_ns[-1]
+        if batch.pose_covariance:  # the newest, drawn at the next flush
+            self.uncertainty = (batch.stamp_ns[-1], batch.x[-1], batch.y[-1], batch.pose_covariance[-1])
+        self._poses("estimated", self.scene.estimate, batch.stamp_ns, batch.x, batch.y, batch.theta)
+        for stamp, x, y, theta in zip(batch.stamp_ns, batch.x, batch.y, batch.theta, strict=True):
+            self.odom.add(stamp, (x, y, theta))
+            self._error(stamp)
+
+    def on_transform(self, m: Transform) -> None:
+        """The estimate's frames as the odometry names them (its poses come in the batches)."""
+        if (m.parent_frame, m.child_frame) != self.estimate_frames:
+            self.estimate_frames = (m.parent_frame, m.child_frame)
+            log_estimate_frames(self.rec, self.scene, *self.estimate_frames)
+
+    def _error(self, stamp_ns: int) -> None:
+        """Odometry against truth, once both poses of a stamp are in."""
+        if stamp_ns not in self.truth or stamp_ns not in self.odom:
+            return
+        truth, odom = self.truth[stamp_ns], self.odom[stamp_ns]
+        self.last_error = (stamp_ns, position_error(odom, truth), heading_error(odom, truth))
+        self.recording.columns(self.scene.error).add(stamp_ns, series=self.last_error[1:])
+
+    def on_status(self, m: ControllerStatus) -> None:
+        self.recording.columns(f"{self.scene.controller}/queue_length").add(m.stamp_ns, scalars=m.queue_length)
+        self.recording.columns(f"{self.scene.controller}/goals_done").add(m.stamp_ns, scalars=m.goals_done)
+        self.mode = m.mode
+        if m.current_action != self.last_action:
+            self.last_action = m.current_action
+            self.recording.set_time(m.stamp_ns)
+            # Two lanes: the kind of action (coloured, see scene.ACTION_KINDS) and the action itself.
+            self.rec.log(self.scene.action, rr.StateChange(state=[m.current_action.split()[0], m.current_action]))
+
+    def on_marker(self, m: Marker) -> list[tuple[int, float, float]]:
+        """The marker drawn; the figures of the laps it completed (lap, odometry error m,
+        distance from the start m), for the recorder's log."""
+        self.markers.append(m)
+        self.recording.set_time(m.stamp_ns)
+        root = self.scene.markers
+        with_odom = [k for k in self.markers if k.odom is not None]
+        self.rec.log(root, rr.Points3D(
+            [(k.odom.x, k.odom.y, 0.02) for k in with_odom], colors=[MARKER_COLOR], radii=[0.04]))
+        # The newest lap's markers labelled, with the mission's start and end (all of them
+        # would be past the viewer's label limit).
+        lap = max((leg[0] for leg in map(parse_leg_label, (k.label for k in self.markers)) if leg), default=None)
+        this_lap = [k for k in with_odom if _lap_of(k) in (lap, None)]
+        prefix = f"{self.scene.name} " if self.scene.frame_prefix else ""
+        self.rec.log(f"{root}/this_lap", rr.Points3D(
+            [(k.odom.x, k.odom.y, 0.03) for k in this_lap],
+            labels=[prefix + (k.label or str(k.index)) for k in this_lap], colors=[MARKER_COLOR], radii=[0.05]))
+        with_truth = [k for k in self.markers if k.truth is not None]
+        self.rec.log(f"{root}/true", rr.Points3D(
+            [(k.truth.x, k.truth.y, 0.02) for k in with_truth], colors=[self.scene.true_color], radii=[0.03]))
+        laps = lap_figures(self.markers)
+        new = laps[self.laps_logged:]
+        for _lap_number, error, distance in new:
+            self.rec.log(f"{self.scene.laps}/odometry_error_m", rr.Scalars(error))
+            self.rec.log(f"{self.scene.laps}/distance_from_start_m", rr.Scalars(distance))
+        self.laps_logged = len(laps)
+        return new
+
+    # -- batches ---------------------------------------------------------------------------
+
+    def send(self, *, final: bool) -> None:
+        """The trajectories' complete strips and the newest uncertainty (the columns go out
+        with every track's, from the recorder)."""
+        for role, points in self.strips.items():
+            self._send_strips(role, points, final=final)
+        self._send_uncertainty()
+
+    def _send_uncertainty(self) -> None:
+        """The 95 % ellipse of the odometry's position covariance, around its newest pose."""
+        if self.uncertainty is None:
+            return
+        stamp, x, y, (xx, xy, _xt, yy, _yt, _tt) = self.uncertainty
+        self.uncertainty = None
+        values, vectors = np.linalg.eigh(np.array([[xx, xy], [xy, yy]]))
+        if values.max() <= 0.0:
+            return
+        angles = np.linspace(0.0, 2.0 * np.pi, ELLIPSE_POINTS)
+        circle = np.stack([np.cos(angles), np.sin(angles)])
+        points = vectors @ (np.sqrt(CHI2_2DOF_95 * np.clip(values, 0.0, None))[:, None] * circle)
+        strip = np.column_stack([points[0] + x, points[1] + y, np.full(ELLIPSE_POINTS, 0.02)])
+        self.recording.set_time(stamp)
+        self.rec.log(f"{self.scene.estimate}/uncertainty", rr.LineStrips3D(
+            [strip], colors=[self.scene.estimated_color], radii=[0.004]))
+
+    def _send_strips(self, role: str, points: Columns, *, final: bool) -> None:
+        """One line strip per whole second of sim time (every STRIP_EVERY-th point and the
+        last), stamped at its last point and starting where the one before ended; the
+        current second waits unless `final`."""
+        if not points.stamps:
+            return
+        seconds = np.asarray(points.stamps, dtype=np.int64) // STRIP_NS
+        complete = len(seconds) if final else int(np.searchsorted(seconds, seconds[-1]))
+        if complete == 0:
+            return
+        stamps, values = points.take(complete)
+        x, y = values["x"], values["y"]
+        cuts = np.flatnonzero(np.diff(seconds[:complete])) + 1
+        strips, ends = [], []
+        previous = self.strip_ends.get(role, (x[0], y[0]))
+        for xs, ys, last in zip(np.split(x, cuts), np.split(y, cuts), np.split(stamps, cuts), strict=True):
+            index = np.arange(len(xs))
+            drawn = (index % STRIP_EVERY == STRIP_EVERY - 1) | (index == len(xs) - 1)
+            xs, ys = xs[drawn], ys[drawn]
+            strip = np.column_stack([np.concatenate([[previous[0]], xs]), np.concatenate([[previous[1]], ys]),
+                                     np.full(len(xs) + 1, TRAJECTORY_HEIGHT[role])])
+            strips.append(strip.astype(np.float32))
+            ends.append(last[-1])
+            previous = (xs[-1], ys[-1])
+        self.strip_ends[role] = previous
+        self.rec.send_columns(f"{self.scene.trajectory}/{role}",
+                              indexes=self.recording.times(np.asarray(ends, dtype=np.int64)),
+                              columns=rr.LineStrips3D.columns(strips=strips))
+
+
+def _lap_of(marker: Marker) -> int | None:
+    """The lap of a drive's marker, None for others (the mission's start and end)."""
+    leg = parse_leg_label(marker.label)
+    return leg[0] if leg else None
