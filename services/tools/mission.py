@@ -9,15 +9,19 @@ import sys
 from pathlib import Path
 
 from services.tools.boxes_mission import BoxesMission, add_mission_arguments, check_mission_arguments, print_report
+from services.tools.fleet_mission import FleetMission, print_fleet_report
+from shared.contract.keys import Keys, robot_names
 from shared.contract.summary import write_summary
 from shared.mesh.bus import RequestError
-from shared.mesh.service import ServiceContext, add_service_arguments
+from shared.mesh.service import ConfigError, ServiceContext, add_service_arguments
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_service_arguments(parser)
     parser.add_argument("course", choices=("boxes",), help="boxes: the seed's rectangle around the boxes")
     add_mission_arguments(parser)
+    parser.add_argument("--robots", default=None, metavar="N|A,B,...",
+                        help="drive every robot of a fleet (as `wheelmesh sim --robots`), each from its own corner")
     parser.add_argument("--run-dir", type=Path, default=Path("."), help="where summary.json is written")
     parser.add_argument("--ready-timeout", type=float, default=60.0,
                         help="wall seconds to wait for the services to answer")
@@ -25,15 +29,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     check_mission_arguments(args)
+    try:
+        fleet = [Keys(name) for name in robot_names(args.robots, args.robot)]
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from exc
     with ServiceContext(args, "mission") as ctx:
         try:
-            summary = BoxesMission(ctx.bus, ctx.keys).run(
-                args.laps, timeout=args.timeout, ready_timeout=args.ready_timeout)
+            mission = FleetMission(ctx.bus, fleet) if len(fleet) > 1 else BoxesMission(ctx.bus, ctx.keys)
+            summary = mission.run(args.laps, timeout=args.timeout, ready_timeout=args.ready_timeout)
         except (TimeoutError, RequestError, RuntimeError) as exc:
             print(f"wheelmesh mission: error: {exc}", file=sys.stderr)
             return 1
     if summary is None:
         return 130
     write_summary(summary, args.run_dir)
-    print_report(summary)
+    (print_fleet_report if len(fleet) > 1 else print_report)(summary)
     return 0
