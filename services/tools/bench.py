@@ -20,6 +20,9 @@
    estimation error squared of the final pose against the propagated covariance.
 5. Security's cost: the same laps on a plain mesh and on a secure one (`--secure`: mutual
    TLS, every service a client of the sim's router, the access rules checked there).
+8. Fleet cost: one lap of 1, 2, 4 and 8 robots in one world (the open floor, a lane per
+   robot: the course has room for four), lockstep as fast as possible, the recorders
+   off: wall time, real-time factor and CPU per robot-tick of each kind of service.
 Prints a table and writes bench.json. Not part of the tests: figures, not pass/fail.
 """
 
@@ -45,6 +48,8 @@ import numpy as np
 import zenoh
 
 from services.tools.boxes_mission import BoxesMission
+from services.tools.fleet_mission import FleetMission
+from shared.contract.course import MAX_ROBOTS
 from shared.contract.messages import JointStates, OdometryBatch, StateBatch
 from shared.contract.realism import PRESETS as PRESETS_REALISM
 from shared.contract.summary import MissionSummary
@@ -74,6 +79,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--secure-laps", type=int, default=1, help="laps of the secure-against-plain comparison")
     parser.add_argument("--secure", metavar="DIR", type=Path, default=None,
                         help="the secrets of its secure mesh (`wheelmesh secure init DIR`; default: new ones)")
+    parser.add_argument("--fleets", default="1,2,4,8", help="robot counts of the fleet-cost runs (one lap each)")
     parser.add_argument("--output", type=Path, default=Path("bench.json"))
 
 
@@ -81,8 +87,11 @@ def run(args: argparse.Namespace) -> int:
     try:
         laps = [int(v) for v in args.laps.split(",")]
         closed_laps = [int(v) for v in args.closed_loop_laps.split(",") if v]
+        fleets = [int(v) for v in args.fleets.split(",") if v]
     except ValueError as exc:
-        raise ConfigError(f"--laps and --closed-loop-laps take comma-separated integers: {exc}") from exc
+        raise ConfigError(f"--laps, --closed-loop-laps and --fleets take comma-separated integers: {exc}") from exc
+    if any(not 1 <= n <= MAX_ROBOTS["open"] for n in fleets):
+        raise ConfigError(f"--fleets: between 1 and {MAX_ROBOTS['open']} robots")
     counts = [*laps, *closed_laps, args.secure_laps, args.consistency_runs, args.calibration_seeds]
     if any(n < 1 for n in counts) or args.messages < 100 or args.pings < 10:
         raise ConfigError("laps must be positive, --messages >= 100, --pings >= 10")
@@ -105,6 +114,8 @@ def run(args: argparse.Namespace) -> int:
     print_consistency(results["consistency"])
     results["calibration_noise"] = calibration_with_noise(args.calibration_seeds)
     print_calibration_noise(results["calibration_noise"])
+    results["fleet"] = [fleet_cost(n) for n in fleets]
+    print_fleet(results["fleet"])
     args.output.write_text(json.dumps(results, indent=2) + "\n")
     print(f"\nwrote {args.output}")
     return 0
@@ -300,6 +311,52 @@ def print_secure(s: dict) -> None:
         cpu = ", ".join(f"{service} {us:.0f}" for service, us in s[name]["cpu_us_per_tick"].items())
         print(f"  {name:<7}{s[name]['wall_s']:>7.1f} s   cpu us/tick: {cpu}")
     print(f"  ratio {s['ratio']:.2f}x; final poses identical: {'yes' if s['same_final_poses'] else 'NO'}")
+
+
+def fleet_cost(robots: int) -> dict:
+    """One lap of `robots` robots in one world (the open floor, a lane each), lockstep as
+    fast as possible, the recorders off: what a robot-tick costs each kind of service."""
+    run_dir = Path(tempfile.mkdtemp(prefix="wheelmesh-bench-fleet-"))
+    names = [f"r{index}" for index in range(1, robots + 1)]
+    options = MeshOptions(robot=names[0], robots=names if robots > 1 else [], world="open",
+                          endpoint=f"tcp/127.0.0.1:{free_port()}", run_dir=run_dir, realtime_factor=0.0, record=False)
+    mesh = ServiceMesh(options)
+    mesh.start()
+    try:
+        mesh.wait_ready()
+        mesh.watch()
+        cpu_before = mesh.cpu_seconds()
+        fleet = FleetMission(mesh.bus, mesh.fleet, progress=lambda _line: None).run(1)
+        cpu = {name: used - cpu_before.get(name, 0.0) for name, used in mesh.cpu_seconds().items()}
+        if mesh.died is not None:
+            raise mesh.died
+    finally:
+        mesh.stop()
+    shutil.rmtree(run_dir, ignore_errors=True)
+    ticks = round(fleet.sim_time_s * CONTROL_HZ)
+    per_role: dict[str, float] = {}
+    for name, used in cpu.items():
+        role = mesh.roles[name][1]
+        per_role[role] = per_role.get(role, 0.0) + used
+    robot_ticks = ticks * robots
+    row = {"robots": robots, "sim_time_s": fleet.sim_time_s, "wall_s": fleet.wall_time_s,
+           "realtime_factor": fleet.realtime_factor, "ticks": ticks,
+           "cpu_us_per_robot_tick": {role: used / robot_ticks * 1e6 for role, used in per_role.items()},
+           "cpu_us_per_robot_tick_total": sum(per_role.values()) / robot_ticks * 1e6,
+           "worst_odom_error_m": max(summary.closure.odom_error_m for summary in fleet.robots.values())}
+    print(f"  {robots} robot(s), 1 lap: {fleet.wall_time_s:.1f} s (x{fleet.realtime_factor:.1f} real time)", flush=True)
+    return row
+
+
+def print_fleet(rows: list[dict]) -> None:
+    print("\nfleet cost: one lap per robot in one world (open floor, lanes), lockstep, recorders off")
+    print(f"{'robots':>7}{'wall s':>8}{'x real':>8}{'wall/robot':>11}{'cpu us/robot-tick':>19}  by service")
+    one = rows[0]["wall_s"] / rows[0]["robots"] if rows else 1.0
+    for r in rows:
+        roles = ", ".join(f"{role} {us:.0f}" for role, us in r["cpu_us_per_robot_tick"].items())
+        per_robot = r["wall_s"] / r["robots"] / one
+        print(f"{r['robots']:>7}{r['wall_s']:>8.1f}{r['realtime_factor']:>8.1f}{per_robot:>10.2f}x"
+              f"{r['cpu_us_per_robot_tick_total']:>19.0f}  {roles}")
 
 
 def bare_loop(*args: str) -> dict:
