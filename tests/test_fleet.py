@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
+import signal
 import threading
 
 import pytest
@@ -17,12 +19,13 @@ from services.nodes.sim.service import Pacing, Simulator, add_arguments, true_ro
 from services.tools.fleet_mission import FleetMission
 from shared.contract.course import LAP_LENGTH, MAX_ROBOTS, lap_goals, start_poses
 from shared.contract.keys import Keys, robot_names
-from shared.contract.messages import GroundTruth, Horizon, ServiceStats, SimInfo, WheelCommand
+from shared.contract.messages import ControllerStatus, GroundTruth, Horizon, ServiceStats, SimInfo, WheelCommand
 from shared.core.inverse_kinematics import compose
 from shared.mesh.service import ConfigError
 from shared.mesh.session import free_port
 from shared.mesh.supervision import MeshOptions, ServiceMesh
 
+from conftest import wait_for
 from fakes import FakeBus
 
 A, B = Keys("a"), Keys("b")
@@ -172,3 +175,35 @@ def test_two_robots_drive_a_lap_each_on_its_own_keys_and_twice_the_same(tmp_path
     for robot in ("a", "b"):
         one, two = first.robots[robot], second.robots[robot]
         assert (one.initial.true, one.final.true, one.final.odom) == (two.initial.true, two.final.true, two.final.odom)
+
+
+@pytest.mark.integration
+def test_one_robots_controller_killed_mid_lap_is_replaced_and_both_laps_complete(tmp_path):
+    """A fleet's services are each robot's own: b's controller killed mid-lap (closed loop)
+    is restarted, the mission sends b what is left, and a's lap is not disturbed."""
+    options = MeshOptions(robot="a", robots=["a", "b"], endpoint=f"tcp/127.0.0.1:{free_port()}", run_dir=tmp_path,
+                          record=False, restarts=3, control_mode="closed-loop")
+    mesh = ServiceMesh(options)
+    mesh.start()
+    result: dict = {}
+    try:
+        mesh.wait_ready()
+        mesh.watch()
+        statuses: list = []
+        mesh.bus.subscribe(B.controller_status, ControllerStatus, statuses.append)
+        mission = threading.Thread(target=lambda: result.update(
+            fleet=FleetMission(mesh.bus, mesh.fleet, progress=lambda _line: None).run(1)))
+        mission.start()
+        wait_for(lambda: any(s.goals_done >= 2 for s in statuses), timeout=120, what="b's second goal done")
+        first = mesh.services["controller.b"].proc.pid
+        os.kill(first, signal.SIGKILL)
+        mission.join(timeout=300)
+        assert mesh.died is None, mesh.died
+        assert mesh.restarted == {"controller.b": 1} and mesh.services["controller.b"].proc.pid != first
+    finally:
+        mesh.stop()
+    fleet = result["fleet"]
+    for robot in ("a", "b"):
+        summary = fleet.robots[robot]
+        assert summary.markers == 4, robot  # every drive of both laps marked
+        assert summary.closure.true_distance_from_start_m < 0.01, robot  # closed loop: back at its start

@@ -105,7 +105,8 @@ def test_controller_refuses_a_bad_batch_whole_and_queues_a_good_one(bus):
     good = bus.query(KEYS.controller_goals, GoalsRequest(goals=[Goal(x=0.15, y=0.0)]))
     node.handle_pending()
     assert bad.error == "goal 1: x must be finite, got inf; no goal was queued"
-    assert empty.error == "no goals given"
+    asked = empty.answer(GoalsReply)  # no goals: a question about what it has
+    assert (asked.accepted, asked.goals_total, asked.instance) == (0, 0, node.instance)
     reply = good.answer(GoalsReply)
     assert (reply.accepted, reply.goals_total) == (1, 1)
 

@@ -153,6 +153,10 @@ class ControllerService(Node):
         self.contacts = batch.contacts[-1]
         if self.next_tick is None:
             self.next_tick = self.sim_tick  # the first tick we may still decide
+        self._report_due()
+
+    def _report_due(self) -> None:
+        """What happened at the ticks the sim has reached."""
         while self.reports and self.reports[0][0] <= self.sim_stamp_ns:
             self._report(self.reports.popleft()[1])
 
@@ -176,6 +180,9 @@ class ControllerService(Node):
     def after_event(self) -> None:
         while self.next_tick is not None and self._may_plan() and self._plan():
             pass
+        # A plan from the tick the sim is at reports it now: a controller that joins a held
+        # sim (restarted while the mission holds time) says it is there without a new tick.
+        self._report_due()
         if self.mark_retries:
             self._retry_marks()
 
@@ -312,8 +319,9 @@ class ControllerService(Node):
             self._send_mark(request, first_attempt)
 
     def _on_goals(self, request: GoalsRequest) -> GoalsReply:
-        if not request.goals:
-            raise BadRequest("no goals given")
+        if not request.goals:  # a question, not an order: what the controller has
+            return GoalsReply(accepted=0, queue_length=self.executor.queue_length,
+                              goals_total=self.executor.goals_total, instance=self.instance)
         if len(request.goals) > MAX_GOALS_PER_REQUEST:
             raise BadRequest(f"{len(request.goals)} goals in one request; at most {MAX_GOALS_PER_REQUEST}")
         try:

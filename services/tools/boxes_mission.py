@@ -294,26 +294,26 @@ class BoxesMission:
         from the current pose:
         (goals sent, its reply); None if the same controller came back (a link that went
         down and up) with its queue."""
-        self.progress("mission: the controller went away; waiting for it to come back")
+        self.progress("mission: the controller went away; holding time still until it is back")
         self.controller_lost = False
-        lost_at = self.status.stamp_ns
-        self._wait(lambda: self.controller_present and (self.status.instance != instance
-                                                        or self.status.stamp_ns > lost_at),
-                   "the controller to come back", CONTROLLER_BACK_TIMEOUT_S)
-        if self.status.instance == instance:
-            self.progress("mission: the same controller is back, with its goals")
-            return None
-        # The new controller has nothing to do: the robot stands while we look.
-        recorded = {m.label: m for m in self._request(self.keys.markers, None, MarkerList,
-                                                      CONTROLLER_BACK_TIMEOUT_S).markers[markers_before:]}
-        for label, stamp in self.finished.items():
-            if label not in recorded:
-                # Its drive ended, but the mark request died with the controller.
-                recorded[label] = self._mark(stamp, label)
-        left = [index for index, goal in enumerate(goals) if goal.label not in recorded]
-        # Held at one tick (briefly: the sim's lockstep timeout applies to us too) while the
-        # pose is read and the goals are sent.
+        # Held from now on: the robot without its controller stops within the sim's command
+        # timeout, and in a fleet the others would drive on into it.
         with LockstepHold(self.bus, self.keys, "mission") as now_ns:
+            self._wait(lambda: self.controller_present, "the controller to come back", CONTROLLER_BACK_TIMEOUT_S)
+            # Goals without goals: which controller it is (its status waits for ticks, held).
+            now = self._request(self.keys.controller_goals, GoalsRequest(goals=[]), GoalsReply,
+                                CONTROLLER_BACK_TIMEOUT_S)
+            if now.instance == instance:
+                self.progress("mission: the same controller is back, with its goals")
+                return None
+            # The new controller has nothing to do: the robot stands while we look.
+            recorded = {m.label: m for m in self._request(self.keys.markers, None, MarkerList,
+                                                          CONTROLLER_BACK_TIMEOUT_S).markers[markers_before:]}
+            for label, stamp in self.finished.items():
+                if label not in recorded:
+                    # Its drive ended, but the mark request died with the controller.
+                    recorded[label] = self._mark(stamp, label)
+            left = [index for index, goal in enumerate(goals) if goal.label not in recorded]
             odom = self._odometry_at(now_ns)
             pose = (odom.x, odom.y, odom.theta)
             resent = []
@@ -331,8 +331,7 @@ class BoxesMission:
                                       GoalsReply, CONTROLLER_BACK_TIMEOUT_S)
                 self._hand(resent, reply)
             else:  # every drive is done: wait for the new controller to be idle
-                s = self.status
-                reply = GoalsReply(accepted=0, queue_length=0, goals_total=s.goals_total, instance=s.instance)
+                reply = now
         self.progress(f"mission: a new controller is there; {len(resent)} goal(s) sent again from "
                       f"({pose[0]:.3f}, {pose[1]:.3f}, {pose[2]:.3f})")
         return len(resent), reply

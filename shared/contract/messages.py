@@ -299,6 +299,10 @@ class Horizon(Message):
     # "publish the state as soon as you reach this stamp": what the participant needs next
     # to decide further ahead (a closed-loop controller: the odometry one period on)
     wake_ns: StampNs | None = None
+    # "I hold time still on purpose" (a mission setting a run up, or waiting for a restarted
+    # controller): the sim waits for a pausing participant as long as it lives, not
+    # `--lockstep-timeout`; a later promise without it ends the pause
+    paused: bool = False
 
 
 # --- history: the recent batches of a stream, for a consumer that missed them -------------

@@ -29,6 +29,7 @@ PUBLISH: dict[str, tuple[str, ...]] = {
     "controller": ("cmd/wheels", "controller/status", "@lockstep/horizon/controller"),
     "calibrate": ("cmd/wheels", "@lockstep/horizon/calibrate"),
     "markers": ("markers/added",),
+    "mission": ("@lockstep/horizon/mission",),  # only to say it holds time on purpose (Horizon.paused)
     # A replay publishes recorded streams again: as trusted as the sim (the rules do not
     # tell robots apart, so it could replay onto a live robot's keys).
     "replay": ("clock", "joint_states", "ground_truth", "state", "odom", "odom/batch", "tf/odom/base_link",

@@ -388,7 +388,9 @@ class Bus:
         return entity
 
     def undeclare(self, entity: Any) -> None:
-        """Undeclare one entity before the bus closes (e.g. a temporary token)."""
+        """Undeclare one entity before the bus closes (e.g. a temporary token or publisher)."""
+        if isinstance(entity, TypedPublisher):
+            entity = entity.entity
         self._declared.remove(entity)
         entity.undeclare()
 
@@ -405,6 +407,7 @@ class Bus:
 class TypedPublisher:
     def __init__(self, publisher: zenoh.Publisher):
         self._publisher = publisher
+        self.entity = publisher  # what `Bus.undeclare` undeclares
 
     def put(self, message: Message) -> bytes:
         """Publish `message`; the payload as sent (for a publisher that keeps what it sent)."""

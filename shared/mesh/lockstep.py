@@ -13,6 +13,7 @@ lockstep the promises' commands are used and the promises are not waited for.
 from __future__ import annotations
 
 import queue
+import threading
 import time
 
 from shared.contract.keys import Keys
@@ -23,20 +24,29 @@ from shared.mesh.session import Interrupted
 
 class LockstepHold:
     """`with LockstepHold(bus, keys, "mission") as stamp_ns:` keeps a lockstep sim at one
-    tick (it joins and never answers) while the body sets things up, then leaves.
+    tick (it joins and never moves its promise on) while the body sets things up or waits,
+    then leaves. It says it pauses on purpose (`Horizon.paused`, again every PAUSE_EVERY_S),
+    so the sim waits as long as the body takes, not only its `--lockstep-timeout`.
 
     Requests made inside (resets, goals) all land in the same tick, so a run that starts
     this way does not depend on how fast its requests travelled. Outside lockstep the
     sim does not wait and this only reports the current tick.
     """
 
+    PAUSE_EVERY_S = 0.5  # wall s: a pause published as a link came up may find no subscriber
+
     def __init__(self, bus: Bus, keys: Keys, name: str, *, timeout: float = 10.0):
         self.bus, self.keys, self.name, self.timeout = bus, keys, name, timeout
         self._clocks: queue.SimpleQueue = queue.SimpleQueue()
         self._entities: list = []
+        self._released = threading.Event()
+        self._pauser: threading.Thread | None = None
 
     def __enter__(self) -> int:
         self._entities.append(self.bus.subscribe_to(self.keys.clock, Clock, self._clocks))
+        # The publisher before the token (see LockstepParticipant).
+        horizon = self.bus.publisher(self.keys.lockstep_horizon(self.name), must_arrive=True)
+        self._entities.append(horizon)
         self.bus.settle()
         self._entities.append(self.bus.declare_token(self.keys.lockstep_participant(self.name)))
         # The sim repeats its current tick when we join; drain to the newest.
@@ -53,9 +63,22 @@ class LockstepHold:
         time.sleep(0.05)
         while not self._clocks.empty():
             clock = self._clocks.get_nowait()
+        pause = Horizon(until_ns=clock.stamp_ns, paused=True)  # covers nothing: time stays where it is
+
+        def keep_pausing() -> None:
+            while True:
+                horizon.put(pause)
+                if self._released.wait(self.PAUSE_EVERY_S):
+                    return
+
+        self._pauser = threading.Thread(target=keep_pausing, name=f"hold-{self.name}", daemon=True)
+        self._pauser.start()
         return clock.stamp_ns
 
     def __exit__(self, *_exc: object) -> None:
+        self._released.set()
+        if self._pauser is not None:
+            self._pauser.join()
         for entity in reversed(self._entities):
             self.bus.undeclare(entity)
         self._entities.clear()

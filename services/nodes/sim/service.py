@@ -348,6 +348,7 @@ class Simulator(Node):
         self.barrier = LockstepBarrier()
         self.early: dict[str, Horizon] = {}  # promises that came before their participant's token
         self.wake: dict[str, int] = {}  # participant -> the stamp whose state it wants as soon as it is there
+        self.pausing: set[str] = set()  # participants holding time still on purpose (Horizon.paused)
         realism = realism or Realism()
         self.robots: list[SimRobot] = []
         for index, (robot_keys, body) in enumerate(zip(fleet, self.physics.robots, strict=True)):
@@ -449,6 +450,10 @@ class Simulator(Node):
                 late = self.barrier.waiting_for(stamp)
                 if not late:
                     return
+                if set(late) <= self.pausing:
+                    # Held on purpose (a mission setting up, or waiting for a restarted
+                    # controller): a pause, not a stall, for as long as the holder lives.
+                    deadline = time.monotonic() + self.pacing.lockstep_timeout_s
                 if time.monotonic() > repeat_at:
                     # A batch published in the moment a link came up can be missed;
                     # receivers skip a row they already have.
@@ -502,6 +507,10 @@ class Simulator(Node):
             robot.commanders.add(name)
         if horizon.wake_ns is not None and horizon.wake_ns > self.stamp_ns:
             self.wake[name] = horizon.wake_ns
+        if horizon.paused:
+            self.pausing.add(name)
+        else:
+            self.pausing.discard(name)
         self.barrier.promise(name, horizon.until_ns)
 
     def _on_other_sim(self, other: OtherSim) -> None:
@@ -527,6 +536,7 @@ class Simulator(Node):
         elif not change.alive and self.barrier.leave(change.name):
             self.log.info("lockstep participant left: %s", change.name)
             self.wake.pop(change.name, None)
+            self.pausing.discard(change.name)
             if change.name in robot.commanders:
                 # Its plan goes with it; the command in force runs into the timeout.
                 robot.commanders.discard(change.name)
