@@ -1,6 +1,7 @@
 """An imperfect robot, in a controlled way: quantised encoders, slip whose variance grows
 with the distance rolled, noisy motors; seeded, so that a lockstep run stays
-bit-identical for a seed (services/nodes/sim/realism.py)."""
+bit-identical for a seed (services/nodes/sim/realism.py); and a floor with patches of
+other friction and a bump (services/nodes/sim/physics.py)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,11 @@ import msgspec
 import numpy as np
 import pytest
 
+from services.nodes.sim.physics import Physics
 from services.nodes.sim.realism import Imperfections
+from services.nodes.sim.robot import TrueRobot
+from shared.contract.course import BUMP_CENTER, FLOOR_PATCHES, floor_features
+from shared.contract.params import NOMINAL_RADIUS, NOMINAL_SEPARATION
 from shared.contract.realism import PRESETS, Realism, load_realism
 
 from conftest import run_cli, run_up_and_mission
@@ -76,11 +81,76 @@ def test_presets_and_files_and_their_errors(tmp_path):
 
 @pytest.mark.integration
 def test_a_seeded_noisy_lockstep_run_is_bit_identical_twice_and_another_seed_differs(tmp_path):
-    lab = "--sim-arg=--realism=lab"
-    first, first_stream, _ = run_up_and_mission(tmp_path / "a", lab)
-    second, second_stream, _ = run_up_and_mission(tmp_path / "b", lab)
-    other, _, _ = run_up_and_mission(tmp_path / "c", lab, "--sim-arg=--noise-seed=1")
+    rough = "--sim-arg=--realism=rough"  # every error source: counts, slip, motors, patches, the bump
+    first, first_stream, _ = run_up_and_mission(tmp_path / "a", rough)
+    second, second_stream, _ = run_up_and_mission(tmp_path / "b", rough)
+    other, _, _ = run_up_and_mission(tmp_path / "c", rough, "--sim-arg=--noise-seed=1")
     for moment in ("initial", "final"):
         assert first[moment]["true"] == second[moment]["true"] and first[moment]["odom"] == second[moment]["odom"]
     assert [(m.x, m.y, m.theta) for m in first_stream] == [(m.x, m.y, m.theta) for m in second_stream]
     assert other["final"]["true"] != first["final"]["true"] and other["final"]["odom"] != first["final"]["odom"]
+
+
+# -- the floor: patches of other friction and a bump (real physics, in process) ----------
+
+
+def _spin_on(floor: list, at: tuple[float, float]) -> tuple[float, list[str]]:
+    """Encoder heading minus true heading after a 1 s spin from rest at `at`; the contacts."""
+    physics = Physics(TrueRobot(), physics_hz=240.0, floor=floor)
+    try:
+        body = physics.robots[0]
+        physics.place(0, *at, 0.0)
+        (left0, right0), _ = body.wheel_states()
+        heading0 = body.pose()[2]
+        body.set_wheel_rates(-3.0, 3.0)
+        physics.step(240)
+        body.set_wheel_rates(0.0, 0.0)
+        physics.step(120)
+        (left1, right1), _ = body.wheel_states()
+        measured = NOMINAL_RADIUS * ((right1 - right0) - (left1 - left0)) / NOMINAL_SEPARATION
+        return measured - (body.pose()[2] - heading0), body.contacts()
+    finally:
+        physics.close()
+
+
+def _cross_bump(height: float) -> float:
+    """Encoder distance minus true distance of a 1 m drive across the bump's place."""
+    physics = Physics(TrueRobot(), physics_hz=240.0, floor=floor_features("boxes", False, height))
+    try:
+        body = physics.robots[0]
+        physics.place(0, BUMP_CENTER[0] + 0.5, BUMP_CENTER[1], math.pi)  # facing -x, the bump 0.5 m ahead
+        (left0, right0), _ = body.wheel_states()
+        x0 = body.pose()[0]
+        body.set_wheel_rates(3.0, 3.0)
+        physics.step(240 * 7)
+        body.set_wheel_rates(0.0, 0.0)
+        physics.step(240)
+        (left1, right1), _ = body.wheel_states()
+        assert x0 - body.pose()[0] > 1.0  # it rolled over
+        return NOMINAL_RADIUS * ((right1 - right0) + (left1 - left0)) / 2 - (x0 - body.pose()[0])
+    finally:
+        physics.close()
+
+
+def test_a_spin_on_the_slippery_patch_slips_and_the_patch_is_ground_not_a_contact():
+    corner = FLOOR_PATCHES[0].center[:2]
+    plain, _ = _spin_on([], corner)
+    slippery, contacts = _spin_on(FLOOR_PATCHES, corner)
+    assert abs(plain) < 1e-4  # the wheels grip: the encoders' heading is the true one
+    assert abs(slippery) > 0.005  # measured 0.016 rad: the wheels spun more than the robot turned
+    assert contacts == []
+
+
+def test_rolling_over_a_bump_makes_the_encoders_count_more_than_the_floor_distance():
+    assert abs(_cross_bump(0.0)) < 2e-5  # measured 3 um
+    assert 3e-4 < _cross_bump(0.005) < _cross_bump(0.01)  # measured 0.85 and 2.5 mm
+
+
+def test_the_rough_preset_has_the_floor_and_the_open_floor_has_none():
+    rough = PRESETS["rough"]
+    assert rough.floor_patches and rough.bump == 0.005
+    assert [f.name for f in floor_features("boxes", rough.floor_patches, rough.bump)] == \
+        ["slippery_corner", "damp_strip", "bump"]
+    assert floor_features("open", True, 0.005) == []
+    with pytest.raises(ValueError, match="bump must be between 0 and 0.02 m"):
+        Realism(bump=0.05).validate()

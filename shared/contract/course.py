@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
-from shared.contract.messages import Box, Goal
+from shared.contract.messages import Box, FloorPatch, Goal
 
 LAP_LEGS: tuple[float, ...] = (3.75, 2.9, 3.75, 2.9)  # m, each after a 90-degree left turn
 LAP_LENGTH = sum(LAP_LEGS)  # m
@@ -40,6 +40,36 @@ BOXES: list[Box] = [
     Box(name="box_middle", center=(-1.45, 1.875, 0.30), size=(0.6, 0.6, 0.6)),
     Box(name="box_north", center=(-1.45, 2.85, 0.20), size=(0.6, 0.6, 0.4)),
 ]
+
+
+# Where the course's floor is unlike the rest (with `Realism.floor_patches`): a slippery
+# patch where the robot from the origin turns at its first corner, a damp one along the
+# second leg; and where a bump crosses the last leg (`Realism.bump`, its height). Only the
+# boxes course has them: the open floor is for calibration.
+FLOOR_PATCHES: list[FloorPatch] = [
+    FloorPatch(name="slippery_corner", center=(0.0, 3.75, 0.0005), size=(0.8, 0.8, 0.001), friction=0.15),
+    FloorPatch(name="damp_strip", center=(-1.45, 3.75, 0.0005), size=(1.0, 0.6, 0.001), friction=0.4),
+]
+BUMP_CENTER, BUMP_LENGTH = (-1.45, 0.0), 0.6  # m: across the last leg, between the boxes and the path's end
+
+
+def floor_features(world: str, patches: bool, bump_height: float) -> list[FloorPatch]:
+    """The patches and the bump a world gets (none on the open floor)."""
+    if world != "boxes":
+        return []
+    features = list(FLOOR_PATCHES) if patches else []
+    if bump_height > 0.0:
+        features.append(FloorPatch(name="bump", center=(*BUMP_CENTER, bump_height / 2),
+                                   size=(bump_footprint(bump_height), BUMP_LENGTH, bump_height), friction=1.0))
+    return features
+
+
+BUMP_RADIUS = 0.1  # m: the hump is a cylinder of this radius, sunk so that it stands `height` high
+
+
+def bump_footprint(height: float) -> float:
+    """The width along the path of a hump of `height` cut from a cylinder of BUMP_RADIUS."""
+    return 2.0 * math.sqrt(BUMP_RADIUS**2 - (BUMP_RADIUS - height) ** 2)
 
 
 # The worlds a sim can build: the seed's course around the boxes, and an open floor for

@@ -153,6 +153,16 @@ class Box(Message):
     size: tuple[float, float, float]  # full extents, m
 
 
+class FloorPatch(Message):
+    """A part of the floor unlike the rest: a patch of other friction (a thin slab, its
+    top 1 mm above the ground) or a bump (a low hump across the path)."""
+
+    name: str
+    center: tuple[float, float, float]
+    size: tuple[float, float, float]  # full extents, m (a bump: its footprint and height)
+    friction: float  # against the wheels' (PyBullet multiplies the two); the ground's is 1
+
+
 class NominalRobot(Message):
     radius: float
     separation: float
@@ -171,6 +181,7 @@ class SimInfo(Message):
     course: list[tuple[float, float]]  # the corners of the seed's rectangle, CCW
     joints: list[str]
     robots: list[str] = []  # every robot of the world (this one among them)
+    floor: list[FloorPatch] = []  # patches of other friction and bumps (the realism's)
 
 
 class ResetRequest(Message):

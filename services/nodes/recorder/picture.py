@@ -20,7 +20,13 @@ matplotlib.use("Agg")  # no display: render to a file
 import matplotlib.pyplot as plt  # noqa: E402  (after choosing the backend)
 from matplotlib.patches import Rectangle  # noqa: E402
 
-from services.nodes.recorder.scene import BOX_COLOR, ESTIMATED_COLOR, MARKER_COLOR, TRUE_COLOR  # noqa: E402
+from services.nodes.recorder.scene import (  # noqa: E402
+    BOX_COLOR,
+    ESTIMATED_COLOR,
+    FLOOR_COLOR,
+    MARKER_COLOR,
+    TRUE_COLOR,
+)
 from shared.contract.course import LAP_LEGS, parse_leg_label  # noqa: E402
 from shared.contract.messages import Marker, SimInfo  # noqa: E402
 
@@ -100,6 +106,10 @@ def _draw_course(axes, robots: list[RobotPaths], info: SimInfo | None) -> None:
             (cx, cy, _), (sx, sy, _) = box.center, box.size
             axes.add_patch(Rectangle((cx - sx / 2, cy - sy / 2), sx, sy, color=_rgb(BOX_COLOR), alpha=0.7))
             axes.annotate(box.name, (cx, cy), ha="center", va="center", fontsize=8)
+        for patch in info.floor:
+            (cx, cy, _), (sx, sy, _) = patch.center, patch.size
+            axes.add_patch(Rectangle((cx - sx / 2, cy - sy / 2), sx, sy, color=_rgb(FLOOR_COLOR), alpha=0.35))
+            axes.annotate(patch.name.replace("_", " "), (cx, cy - sy / 2), ha="center", va="top", fontsize=7)
         corners = list(info.course) + list(info.course[:1])
         axes.plot(*zip(*corners, strict=True), color="0.6", linestyle=":", linewidth=1, label="course")
     inset = _inset(axes, robots[0].true_path if robots else [])

@@ -39,6 +39,7 @@ MARKER_COLOR = (220, 30, 30)
 COURSE_COLOR = (150, 150, 150)
 BOX_COLOR = (200, 140, 60)
 GROUND_COLOR = (225, 225, 220)
+FLOOR_COLOR = (120, 150, 200)  # patches of other friction, bumps
 BODY_SIZE = (0.30, 0.26, 0.08)  # m, the estimate's wireframe around base_link
 BODY_OFFSET = (-0.06, 0.0, 0.09)  # from base_link on the ground: the chassis sits on the axle
 ESTIMATE_LIFT = 0.03  # m the estimate's body is drawn above the true one
@@ -245,6 +246,12 @@ def log_world(rec: rr.RecordingStream, info: SimInfo) -> None:
     rec.log("world/boxes", rr.Boxes3D(
         centers=[b.center for b in info.boxes], half_sizes=[[s / 2 for s in b.size] for b in info.boxes],
         labels=[b.name for b in info.boxes], colors=[BOX_COLOR], fill_mode="solid"), static=True)
+    if info.floor:  # patches of other friction and bumps (the sim's realism)
+        rec.log("world/floor", rr.Boxes3D(
+            centers=[p.center for p in info.floor], half_sizes=[[s / 2 for s in p.size] for p in info.floor],
+            labels=[f"{p.name} (friction {p.friction:g})" if p.name != "bump" else f"bump {p.size[2] * 1000:g} mm"
+                    for p in info.floor],
+            colors=[FLOOR_COLOR], fill_mode="solid"), static=True)
     xs = [x for x, _ in info.course]
     ys = [y for _, y in info.course]
     centre = ((min(xs) + max(xs)) / 2, (min(ys) + max(ys)) / 2, -0.001)

@@ -42,8 +42,8 @@ pybullet = _import_pybullet_quietly()
 import pybullet_data  # noqa: E402  (after pybullet, which it belongs to)
 
 from services.nodes.sim.robot import TrueRobot  # noqa: E402
-from shared.contract.course import DEFAULT_WORLD, WORLDS  # noqa: E402
-from shared.contract.messages import Box  # noqa: E402
+from shared.contract.course import BUMP_RADIUS, DEFAULT_WORLD, WORLDS  # noqa: E402
+from shared.contract.messages import Box, FloorPatch  # noqa: E402
 from shared.contract.robot_model import robot_urdf  # noqa: E402
 
 SOLVER_ITERATIONS = 100
@@ -54,8 +54,9 @@ class Physics:
 
     def __init__(self, robots: TrueRobot | list[TrueRobot], *, physics_hz: float, gui: bool = False,
                  world: str = DEFAULT_WORLD, names: list[str] | None = None,
-                 starts: list[tuple[float, float, float]] | None = None):
-        """`names` and `starts` (x, y, theta) per robot; default one robot at the origin."""
+                 starts: list[tuple[float, float, float]] | None = None, floor: list[FloorPatch] | None = None):
+        """`names` and `starts` (x, y, theta) per robot, default one robot at the origin;
+        `floor`: patches of other friction and bumps (shared/contract/course.py)."""
         robots = [robots] if isinstance(robots, TrueRobot) else list(robots)
         names = names or [f"robot {index}" for index in range(len(robots))]
         starts = starts or [(0.0, 0.0, 0.0)] * len(robots)
@@ -75,9 +76,12 @@ class Physics:
         self._p.setGravity(0, 0, -9.81)
         self.plane = self._p.loadURDF("plane.urdf")
         self.boxes = WORLDS[world]
-        # What can touch a robot, by body id: the boxes and the other robots.
+        self.floor = list(floor or [])
+        # The ground a wheel rolls on (no contact worth reporting), and what else can touch
+        # a robot, by body id: the boxes and the other robots.
+        self.ground = {self.plane, *(self._add_floor(patch) for patch in self.floor)}
         self.names: dict[int, str] = {self._add_box(box): box.name for box in self.boxes}
-        self.robots = [RobotBody(self._p, robot, start, self.plane, self.names) for robot, start in
+        self.robots = [RobotBody(self._p, robot, start, self.ground, self.names) for robot, start in
                        zip(robots, starts, strict=True)]
         for body, name in zip(self.robots, names, strict=True):
             self.names[body.body] = name
@@ -93,6 +97,26 @@ class Physics:
         shape = self._p.createCollisionShape(pybullet.GEOM_BOX, halfExtents=half)
         visual = self._p.createVisualShape(pybullet.GEOM_BOX, halfExtents=half, rgbaColor=(0.8, 0.55, 0.25, 1))
         return self._p.createMultiBody(0, shape, visual, basePosition=box.center)
+
+    def _add_floor(self, patch: FloorPatch) -> int:
+        """A patch: a slab 1 mm high of its own friction; a bump: a cylinder across the
+        path, sunk so that it stands its height above the ground."""
+        if patch.name == "bump":
+            height = patch.size[2]
+            rotation = self._p.getQuaternionFromEuler((math.pi / 2, 0, 0))  # the cylinder's axis along y
+            shape = self._p.createCollisionShape(pybullet.GEOM_CYLINDER, radius=BUMP_RADIUS, height=patch.size[1])
+            visual = self._p.createVisualShape(pybullet.GEOM_CYLINDER, radius=BUMP_RADIUS, length=patch.size[1],
+                                               rgbaColor=(0.3, 0.3, 0.3, 1))
+            body = self._p.createMultiBody(0, shape, visual, basePosition=(patch.center[0], patch.center[1],
+                                                                           height - BUMP_RADIUS),
+                                           baseOrientation=rotation)
+        else:
+            half = [s / 2.0 for s in patch.size]
+            shape = self._p.createCollisionShape(pybullet.GEOM_BOX, halfExtents=half)
+            visual = self._p.createVisualShape(pybullet.GEOM_BOX, halfExtents=half, rgbaColor=(0.5, 0.6, 0.8, 1))
+            body = self._p.createMultiBody(0, shape, visual, basePosition=patch.center)
+        self._p.changeDynamics(body, -1, lateralFriction=patch.friction)
+        return body
 
     def settle(self, steps: int = 120) -> None:
         """Let the robots come to rest on their wheels and casters before time starts."""
@@ -116,11 +140,11 @@ class Physics:
 class RobotBody:
     """One robot in a Physics world: its motors, encoders, pose and contacts."""
 
-    def __init__(self, p: _Bound, robot: TrueRobot, start: tuple[float, float, float], plane: int,
+    def __init__(self, p: _Bound, robot: TrueRobot, start: tuple[float, float, float], ground: set[int],
                  names: dict[int, str]):
         self._p = p
         self.robot = robot
-        self._plane = plane
+        self._ground = ground  # the bodies it rolls on
         self._names = names  # the world's, by body id (shared: it grows as robots are added)
         self._mean_radius = (robot.radius_left + robot.radius_right) / 2.0
         with tempfile.TemporaryDirectory() as tmp:
@@ -168,7 +192,7 @@ class RobotBody:
 
     def contacts(self) -> list[str]:
         """The names of what touches the robot now (boxes, other robots), the ground aside (sorted)."""
-        touching = {point[2] for point in self._p.getContactPoints(bodyA=self.body)} - {self._plane, self.body}
+        touching = {point[2] for point in self._p.getContactPoints(bodyA=self.body)} - self._ground - {self.body}
         return sorted(self._names.get(body, f"body {body}") for body in touching)
 
     def place(self, x: float, y: float, theta: float) -> None:

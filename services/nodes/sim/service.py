@@ -13,7 +13,9 @@ scheduled for that stamp, else the latest `cmd/wheels`. Pacing:
   the participants' promises allow).
 How imperfect the robot is (`--realism ideal|lab|rough|FILE.toml`, services/nodes/sim/
 realism.py): encoder counts, non-systematic slip in what the encoders report, motor rate
-noise; seeded, restarted with every fresh physics world. The truth stays exact.
+noise, seeded and restarted with every fresh physics world; and the floor: the course's
+patches of other friction and a bump (physics: the wheels really slip and climb). The
+truth stays exact.
 Several robots (`--robots a,b,c` or `--robots 3`) share one world and one clock: each
 has its own prefix `wheelmesh/<robot>/`, its own true geometry (`--true-separation b:0.34`)
 and start (shared/contract/course.py `start_poses`), its own streams, queries and random
@@ -36,7 +38,7 @@ import msgspec
 from services.nodes.sim.physics import Physics
 from services.nodes.sim.realism import Imperfections
 from services.nodes.sim.robot import TrueRobot
-from shared.contract.course import COURSE_CORNERS, DEFAULT_WORLD, WORLDS, start_poses
+from shared.contract.course import COURSE_CORNERS, DEFAULT_WORLD, WORLDS, floor_features, start_poses
 from shared.contract.keys import Keys, robot_names
 from shared.contract.messages import (
     Clock,
@@ -190,6 +192,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     noise.add_argument("--slip", type=float, default=None,
                        help="m^2 per m: variance of a wheel's measured travel per metre rolled")
     noise.add_argument("--motor-noise", type=float, default=None, help="relative std of a motor's rate, per tick")
+    noise.add_argument("--floor-patches", choices=("on", "off"), default=None,
+                       help="the course's patches of other friction (a slippery corner, a damp strip)")
+    noise.add_argument("--bump", type=float, default=None, metavar="M",
+                       help="the height of a bump across the course's last leg (0: none)")
     noise.add_argument("--noise-seed", type=int, default=None, help="seed of the random streams")
     sim.add_argument("--robots", default=None, metavar="N|A,B,...",
                      help="several robots in one world: a count (<robot>1 ... <robot>N) or names; each under its "
@@ -232,9 +238,10 @@ def run(args: argparse.Namespace) -> int:
                 raise ConfigError(f"another simulator already serves robot {keys.robot!r} ({running[0]}); "
                                   "give this one another --robot")
         poses = [(start.x, start.y, start.theta) for start in starts]
+        floor = floor_features(args.world, realism.floor_patches, realism.bump)
         simulator = Simulator(ctx.bus, fleet, ctx.stop, pacing,
                               lambda: Physics(robots, physics_hz=pacing.physics_hz, gui=args.gui, world=args.world,
-                                              names=names, starts=poses),
+                                              names=names, starts=poses, floor=floor),
                               world=args.world, limits=limits, realism=realism)
         try:
             simulator.run()
@@ -280,7 +287,8 @@ def realism_from_args(args: argparse.Namespace) -> Realism:
         realism = load_realism(args.realism)
         changes = {field: value for field, value in (
             ("encoder_counts", args.encoder_counts), ("slip", args.slip), ("motor_noise", args.motor_noise),
-            ("seed", args.noise_seed)) if value is not None}
+            ("floor_patches", None if args.floor_patches is None else args.floor_patches == "on"),
+            ("bump", args.bump), ("seed", args.noise_seed)) if value is not None}
         realism = msgspec.structs.replace(realism, **changes)
         realism.validate()
     except ValueError as exc:
@@ -615,6 +623,7 @@ class Simulator(Node):
             course=COURSE_CORNERS,
             joints=robot.joint_names,
             robots=[r.name for r in self.robots],
+            floor=self.physics.floor,
         )
 
     def _reset(self, robot: SimRobot, request: ResetRequest) -> ResetReply:
