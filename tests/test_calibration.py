@@ -180,13 +180,15 @@ def test_a_robot_two_percent_off_nominal_calibrates_on_the_open_floor_with_no_co
     output = tmp_path / "calibration.toml"
     result = subprocess.run(
         [sys.executable, "-m", "services.cli", "calibrate", "--runs", "3", "--segments", "8", "--umbmark-runs", "1",
-         "--output", str(output), "--log-dir", str(tmp_path), "--sim-arg=--true-radius-left=0.049",
+         "--noise-runs", "3", "--noise-length", "1", "--output", str(output), "--log-dir", str(tmp_path),
+         "--sim-arg=--true-radius-left=0.049",
          "--sim-arg=--true-radius-right=0.051", "--sim-arg=--true-separation=0.3264"],
         cwd=REPO, capture_output=True, text=True, timeout=600, stdin=subprocess.DEVNULL)
     assert result.returncode == 0, result.stderr[-3000:]
     params = load_params(output)
     assert set(params.contacts) == {"seed straight runs", "seed spins", "gain drives", "least-squares segments",
-                                    "UMBmark squares", "held-out lap"}
+                                    "UMBmark squares", "noise runs", "held-out lap"}
+    assert 0.0 <= params.k_left < 1e-10 and 0.0 <= params.k_right < 1e-10  # an ideal robot's wheels: no noise
     assert all(verdict.startswith("no contact") for verdict in params.contacts.values()), params.contacts
     assert "contacts (anything but the ground" in result.stdout
     rows = {line.split()[0]: line.split() for line in result.stdout.splitlines()

@@ -110,10 +110,15 @@ def run(args: argparse.Namespace) -> int:
     print_odometry(results["odometry"])
     results["secure"] = secure_against_plain(args.secure_laps, args.secure)
     print_secure(results["secure"])
-    results["consistency"] = odometry_consistency(args.consistency_runs)
-    print_consistency(results["consistency"])
     results["calibration_noise"] = calibration_with_noise(args.calibration_seeds)
     print_calibration_noise(results["calibration_noise"])
+    results["consistency"] = odometry_consistency(args.consistency_runs)
+    print_consistency(results["consistency"])
+    spread = results["calibration_noise"]["spread"]
+    results["consistency_calibrated"] = odometry_consistency(
+        args.consistency_runs, k=(spread["k_left"]["mean"], spread["k_right"]["mean"]),
+        source="k measured by calibrate (mean over its seeds)")
+    print_consistency(results["consistency_calibrated"])
     results["fleet"] = [fleet_cost(n) for n in fleets]
     print_fleet(results["fleet"])
     args.output.write_text(json.dumps(results, indent=2) + "\n")
@@ -209,15 +214,19 @@ def secure_against_plain(laps: int, secrets: Path | None = None) -> dict:
             "same_final_poses": rows["secure"]["final"] == rows["plain"]["final"]}
 
 
-def odometry_consistency(runs: int, laps: int = 1, preset: str = "lab") -> dict:
+def odometry_consistency(runs: int, laps: int = 1, preset: str = "lab", k: tuple[float, float] | None = None,
+                         source: str = "") -> dict:
     """Does the odometry know its own uncertainty? `runs` seeded laps of a robot with the
-    `preset`'s noise, the odometry told the preset's slip as k_left = k_right; at the
-    mission's end the error e = odometry - truth against the propagated covariance P:
-    NEES = e^T P^-1 e, whose mean over the runs lies in the 95 % chi-square band if the
-    covariance is consistent (Bar-Shalom, Li & Kirubarajan, 5.4)."""
+    `preset`'s noise, the odometry told k_left, k_right: `k` (e.g. what `calibrate`
+    measured), else the preset's slip; at the mission's end the error e = odometry - truth
+    against the propagated covariance P: NEES = e^T P^-1 e, whose mean over the runs lies
+    in the 95 % chi-square band if the covariance is consistent (Bar-Shalom, Li &
+    Kirubarajan, 5.4)."""
     realism = PRESETS_REALISM[preset]
+    k_left, k_right = k or (realism.slip, realism.slip)
+    source = source or f"{preset} preset slip"
     params = Path(tempfile.mkdtemp(prefix="wheelmesh-bench-params-")) / "params.toml"
-    params.write_text(f"k_left = {realism.slip!r}\nk_right = {realism.slip!r}\nmethod = \"{preset} preset slip\"\n")
+    params.write_text(f"k_left = {k_left!r}\nk_right = {k_right!r}\nmethod = \"{source}\"\n")
 
     def covariance_at_end(mesh: ServiceMesh, summary: MissionSummary) -> list[float]:
         end = summary.final.stamp_ns
@@ -238,7 +247,8 @@ def odometry_consistency(runs: int, laps: int = 1, preset: str = "lab") -> dict:
         print(f"  seed {seed}: error ({error[0] * 1000:+.2f}, {error[1] * 1000:+.2f}) mm, "
               f"{math.degrees(error[2]):+.3f} deg; NEES {full[-1]:.2f}", flush=True)
     shutil.rmtree(params.parent, ignore_errors=True)
-    return {"runs": runs, "laps": laps, "preset": preset, "nees": full, "nees_position": position,
+    return {"runs": runs, "laps": laps, "preset": preset, "k": [k_left, k_right], "k_source": source,
+            "nees": full, "nees_position": position,
             "mean_nees": statistics.fmean(full), "band_3dof": chi2_mean_band(3, runs),
             "mean_nees_position": statistics.fmean(position), "band_2dof": chi2_mean_band(2, runs)}
 
@@ -264,11 +274,14 @@ def calibration_with_noise(seeds: int, preset: str = "lab") -> dict:
             umbmark = [float(line.split("E_max,syst = ")[1].split(" m")[0]) for line in result.stdout.splitlines()
                        if line.startswith("UMBmark ") and "E_max,syst = " in line]
         rows.append({"seed": seed, **{k: params[k] for k in ("radius_left", "radius_right", "separation")},
+                     "k_left": params.get("k_left", 0.0), "k_right": params.get("k_right", 0.0),
                      "umbmark_before_m": umbmark[0], "umbmark_after_m": umbmark[1]})
         print(f"  seed {seed}: r_L {rows[-1]['radius_left']:.5f}, r_R {rows[-1]['radius_right']:.5f}, "
-              f"b {rows[-1]['separation']:.5f}; UMBmark {umbmark[0]:.3f} -> {umbmark[1]:.3f} m", flush=True)
+              f"b {rows[-1]['separation']:.5f}; k_L {rows[-1]['k_left']:.2e}, k_R {rows[-1]['k_right']:.2e}; "
+              f"UMBmark {umbmark[0]:.3f} -> {umbmark[1]:.3f} m", flush=True)
     truth = {"radius_left": ASYMMETRIC_ROBOT["radius-left"], "radius_right": ASYMMETRIC_ROBOT["radius-right"],
              "separation": ASYMMETRIC_ROBOT["separation"]}
+    truth |= {"k_left": PRESETS_REALISM[preset].slip, "k_right": PRESETS_REALISM[preset].slip}  # the preset's slip
     spread = {name: {"mean": statistics.fmean(r[name] for r in rows), "stdev": statistics.stdev(r[name] for r in rows),
                      "worst_error_pct": max(abs(r[name] / value - 1) * 100 for r in rows)}
               for name, value in truth.items()}
@@ -278,7 +291,7 @@ def calibration_with_noise(seeds: int, preset: str = "lab") -> dict:
 def print_calibration_noise(c: dict) -> None:
     print(f"\nleast squares with noise ({c['preset']} preset, {c['seeds']} seeds, shortened calibrate):")
     for name, s in c["spread"].items():
-        print(f"  {name:<13} truth {c['truth'][name]:.5f}  mean {s['mean']:.5f}  stdev {s['stdev']:.1e}  "
+        print(f"  {name:<13} truth {c['truth'][name]:.5g}  mean {s['mean']:.5g}  stdev {s['stdev']:.1e}  "
               f"worst {s['worst_error_pct']:.3f} %")
     before = [r["umbmark_before_m"] for r in c["runs"]]
     after = [r["umbmark_after_m"] for r in c["runs"]]
@@ -300,7 +313,8 @@ def chi2_mean_band(dof: int, runs: int, z: float = 1.959964) -> tuple[float, flo
 def print_consistency(c: dict) -> None:
     low, high = c["band_3dof"]
     plow, phigh = c["band_2dof"]
-    print(f"\nodometry consistency over {c['runs']} seeded {c['laps']}-lap runs ({c['preset']} preset): mean NEES "
+    print(f"\nodometry consistency over {c['runs']} seeded {c['laps']}-lap runs ({c['preset']} preset; k_L "
+          f"{c['k'][0]:.2e}, k_R {c['k'][1]:.2e}: {c['k_source']}): mean NEES "
           f"{c['mean_nees']:.2f} (95 % band {low:.2f}-{high:.2f}, 3 dof: x, y, theta); position only "
           f"{c['mean_nees_position']:.2f} ({plow:.2f}-{phigh:.2f})")
 

@@ -11,9 +11,12 @@ and ground truth. Then:
    standard errors;
 3. UMBmark: n clockwise and n counter-clockwise squares driven on odometry, before and
    after its correction;
-4. a report: each method's parameters and the odometry error it gives on a held-out
+4. the wheels' noise: repeated straight runs, each at its own speed, for k_L and k_R of
+   the odometry's covariance (shared/core/wheel_noise.py);
+5. a report: each method's parameters and the odometry error it gives on a held-out
    path none was fitted on (one lap of the seed's rectangle);
-and writes `calibration.toml` (least squares geometry, gains measured with it) and
+and writes `calibration.toml` (least squares geometry, gains measured with it, k_L and
+k_R) and
 `calibration.png` beside it (calibration_picture.py).
 """
 
@@ -48,6 +51,7 @@ from shared.core.calibration import (
 from shared.core.goal_executor import CLOSED_LOOP, GoalExecutor
 from shared.core.inverse_kinematics import DRIVE_WHEEL_SPEED, ROTATE_WHEEL_SPEED
 from shared.core.kinematics import ArcOdometry, wrap_angle
+from shared.core.wheel_noise import WheelNoiseFit, fit_wheel_noise
 from shared.mesh.bus import Bus, RequestError
 from shared.mesh.session import build_config, free_port, open_session
 from shared.mesh.supervision import ServiceDied, ServiceProcess
@@ -55,12 +59,17 @@ from shared.mesh.wheel_driver import LockstepWheelDriver, Snapshot
 
 log = logging.getLogger("wheelmesh.calibrate")
 SEED_RATE, SEED_DURATION = 1.0, 4.0  # rad/s, s: the seed's experiment
+# The wheels' noise: straight runs this long, as many; long, because over short ones the
+# encoders' rounding (tens of um per reading) swamps the slip (tens of um per metre).
+NOISE_RUNS, NOISE_LENGTH_M = 20, 10.0  # 200 m: k to about 20 % (the rounding limits it)
+NOISE_SAMPLE_TICKS = 15  # a sample of encoders and truth every quarter second
+NOISE_SPEEDS = (0.5, 1.0)  # of the drive speed: each run its own, so the rounding falls differently
 SIM_START_TIMEOUT_S = 30.0
 
 
 def calibrate(output: Path, *, sim_args: list[str], log_dir: Path, endpoint: str | None = None, runs: int = 10,
               segments: int = 40, umbmark_runs: int = 5, side: float = 2.0, seed: int = 1,
-              secure: str | None = None) -> Report:
+              noise_runs: int = NOISE_RUNS, noise_length: float = NOISE_LENGTH_M, secure: str | None = None) -> Report:
     """The whole procedure against a simulator of its own; prints the report, writes
     `output`. `secure`: a secrets directory (the sim then admits only its roles)."""
     endpoint = endpoint or f"{'tls' if secure else 'tcp'}/127.0.0.1:{free_port()}"
@@ -77,7 +86,8 @@ def calibrate(output: Path, *, sim_args: list[str], log_dir: Path, endpoint: str
     try:
         session = Calibration(bus, Keys(), progress=lambda line: print(line, file=sys.stderr, flush=True),
                               alive=sim_alive)
-        report = session.run(runs, segments, umbmark_runs, side, random.Random(seed))
+        report = session.run(runs, segments, umbmark_runs, side, random.Random(seed), noise_runs=noise_runs,
+                             noise_length=noise_length)
     except (TimeoutError, RequestError):
         sim_alive()  # a sim that died is the reason: say so in its own words
         raise
@@ -108,6 +118,7 @@ class Report:
     umbmark_before: UmbmarkResult
     umbmark_after: UmbmarkResult
     umbmark_params: RobotParams
+    wheel_noise: WheelNoiseFit
     params: RobotParams
     held_out: dict[str, tuple[float, float]]  # method -> (end position error m, heading error rad)
     contacts: dict[str, str]  # kind of drive -> "no contact", or what touched and which were refused
@@ -147,7 +158,8 @@ class Calibration:
                                                alive=alive)
         self.checks = {kind: ContactCheck(refuse) for kind, refuse in (
             ("seed straight runs", True), ("seed spins", True), ("gain drives", False),
-            ("least-squares segments", True), ("UMBmark squares", True), ("held-out lap", False))}
+            ("least-squares segments", True), ("UMBmark squares", True), ("noise runs", True),
+            ("held-out lap", False))}
 
     def _touched(self, start: Snapshot, end: Snapshot) -> dict[str, int]:
         return self.driver.contacts_between(start.stamp_ns, end.stamp_ns)
@@ -249,7 +261,25 @@ class Calibration:
             odometry.update(snapshot.stamp_ns, *snapshot.joints.position)
         return self.driver.hold(self.driver.ticks_for(0.5))
 
-    # -- 4. held-out path ----------------------------------------------------------------
+    # -- 4. the wheels' noise ------------------------------------------------------------
+
+    def wheel_noise(self, params: RobotParams, runs: int, length: float, rng: random.Random) -> WheelNoiseFit:
+        """k_L and k_R from `runs` straight runs of `length` m, each at its own speed, with
+        the geometry `params` believes (the least-squares one)."""
+        samples = []
+        for i in range(runs):
+            self.reset()
+            rate = DRIVE_WHEEL_SPEED * rng.uniform(*NOISE_SPEEDS)
+            trace = [self.driver.snapshot()]
+            segment = self.driver.drive(rate, rate, length / (rate * params.mean_radius), trace=trace)
+            if self.checks["noise runs"].clean(f"run {i + 1}", segment.contacts):
+                samples.append([(s.joints.position[0], s.joints.position[1], s.truth.x, s.truth.y, s.truth.theta)
+                                for s in trace[::NOISE_SAMPLE_TICKS]])
+            self.progress(f"wheel noise: straight run {i + 1}/{runs} at {rate:.2f} rad/s")
+        return fit_wheel_noise(samples, params.radius_left, params.radius_right, params.separation,
+                               seed=rng.randrange(1 << 31))
+
+    # -- 5. held-out path ----------------------------------------------------------------
 
     def held_out_trace(self) -> list[Snapshot]:
         """One lap of the seed's rectangle, as raw timed wheel commands, every tick kept."""
@@ -264,7 +294,8 @@ class Calibration:
         self.progress("held-out path: one lap of the rectangle driven")
         return trace
 
-    def run(self, runs: int, segments: int, umbmark_runs: int, side: float, rng: random.Random) -> Report:
+    def run(self, runs: int, segments: int, umbmark_runs: int, side: float, rng: random.Random, *,
+            noise_runs: int = NOISE_RUNS, noise_length: float = NOISE_LENGTH_M) -> Report:
         self.driver.start()
         dx, dtheta = self.seed_runs(runs)
         seed = seed_estimate(dx, dtheta, SEED_RATE, SEED_DURATION)
@@ -281,20 +312,25 @@ class Calibration:
         ls_params = RobotParams(radius_left=fit.radius_left, radius_right=fit.radius_right,
                                 separation=fit.separation, method="least squares")
         k_f, k_r = self.gains(ls_params)
+        noise = self.wheel_noise(ls_params, noise_runs, noise_length, rng)
         trace = self.held_out_trace()
         held_out = {name: odometry_error(trace, p) for name, p in
                     (("nominal", nominal), ("seed", seed_params), ("least squares", ls_params),
                      ("umbmark", umb_params))}
         contacts = {kind: check.verdict() for kind, check in self.checks.items()}
-        params = _with(ls_params, k_f=k_f, k_r=k_r, date=datetime.now(UTC).isoformat(timespec="seconds"),
+        params = _with(ls_params, k_f=k_f, k_r=k_r, k_left=noise.k_left, k_right=noise.k_right,
+                       date=datetime.now(UTC).isoformat(timespec="seconds"),
                        residuals={"rms_heading_rad": fit.rms_heading_residual,
                                   "rms_distance_m": fit.rms_distance_residual,
                                   "stderr_radius_left_m": fit.stderr_radius_left,
                                   "stderr_radius_right_m": fit.stderr_radius_right,
                                   "stderr_separation_m": fit.stderr_separation,
-                                  "held_out_end_error_m": held_out["least squares"][0]},
+                                  "held_out_end_error_m": held_out["least squares"][0],
+                                  "stderr_k_left_m": noise.stderr_left, "stderr_k_right_m": noise.stderr_right,
+                                  "encoder_rounding_m2": (noise.rounding_left + noise.rounding_right) / 2},
                        contacts=contacts)
-        return Report(dx, dtheta, seed, seed_params, fit, before, after, umb_params, params, held_out, contacts)
+        return Report(dx, dtheta, seed, seed_params, fit, before, after, umb_params, noise, params, held_out,
+                      contacts)
 
 
 # A pair of consecutive rows further apart than this was not driven: a reset placed the
@@ -407,6 +443,10 @@ def print_report(r: Report) -> None:
           f"r_R = {f.radius_right:.5f} +- {f.stderr_radius_right:.1e} m, b = {f.separation:.5f} +- "
           f"{f.stderr_separation:.1e} m; rms residuals {f.rms_heading_residual:.1e} rad, "
           f"{f.rms_distance_residual:.1e} m per window")
+    n = r.wheel_noise
+    print(f"wheel noise ({n.windows} windows over {n.distance:.1f} m of straight runs): k_L = {n.k_left:.2e} +- "
+          f"{n.stderr_left:.1e} m, k_R = {n.k_right:.2e} +- {n.stderr_right:.1e} m (variance per metre rolled); "
+          f"encoder rounding {math.sqrt(max((n.rounding_left + n.rounding_right) / 2, 0.0)) * 1e6:.0f} um per window")
     for name, u in (("before", r.umbmark_before), ("after", r.umbmark_after)):
         print(f"UMBmark {name}: CW centre ({u.cw_centre[0]:+.4f}, {u.cw_centre[1]:+.4f}) m, CCW centre "
               f"({u.ccw_centre[0]:+.4f}, {u.ccw_centre[1]:+.4f}) m, E_max,syst = {u.e_max_syst:.4f} m, "

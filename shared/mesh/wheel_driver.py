@@ -143,15 +143,29 @@ class LockstepWheelDriver:
     def hold(self, ticks: int, left: float = 0.0, right: float = 0.0,
              trace: list[Snapshot] | None = None) -> Snapshot:
         """Command (left, right) for `ticks` control periods; return the state after.
-        With `trace`, the state of every tick is appended to it."""
+        With `trace`, the state of every tick is appended to it. The ticks are promised
+        at once (one promise, one wait), once the control period is known."""
         if self.clock is None:
             self.start()
+        if ticks > 0 and self.control_period_ns is None:
+            self._step(1, left, right, trace)  # two ticks seen: the period is known
+            ticks -= 1
+        if ticks > 0:
+            self._step(ticks, left, right, trace)
+        return self.snapshot()
+
+    def _step(self, ticks: int, left: float, right: float, trace: list[Snapshot] | None) -> None:
+        """Promise the rates for the current tick and the `ticks - 1` after it (the sim
+        steps exactly those), then take each tick as it comes."""
+        stamp = self.clock.stamp_ns
+        # Up to half a period past the last tick: stamps are whole ns, rounded from the step
+        # count, so the last tick's stamp is only about `ticks - 1` periods on.
+        until = stamp + 1 if ticks == 1 else stamp + (ticks - 1) * self.control_period_ns + self.control_period_ns // 2
+        self.lockstep.promise(until, [CommandSegment(start_ns=stamp, left=left, right=right)])
         for _ in range(ticks):
-            self.command(left, right)
             self.next_tick()
             if trace is not None:
                 trace.append(self.snapshot())
-        return self.snapshot()
 
     def contacts_between(self, start_ns: int, end_ns: int) -> dict[str, int]:
         """What touched the robot in the ticks from `start_ns` to `end_ns` (both seen in a

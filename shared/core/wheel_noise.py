@@ -1,0 +1,114 @@
+"""How noisy a robot's wheel travel is, from repeated straight runs: k_left and k_right of
+the odometry's covariance model (shared/core/covariance.py: a wheel's measured travel
+differs from what it rolled by noise of variance k |ds|).
+
+Each run is a sequence of samples (encoder angles and the true pose). Over a window of a
+run, a wheel's measured travel is its radius times its encoder increment; what it truly
+rolled follows from the true pose increment (the arc of the axle's centre, plus or minus
+half the separation times the turn). Their difference has a systematic part, a fraction
+of the travel (a radius slightly off: removed by a fit through the origin), and a random
+part whose variance is k |ds| from the slip plus a constant from the encoders' rounding
+(two whole-count readings per window, independent of its length). So the squared
+residuals are fitted as a straight line in the window's travel (weighted by the variance
+the line predicts, refitted): the slope is k, the intercept the rounding. Windows of
+several lengths give the line its slope: short ones are all rounding, long ones all
+slip. Windows of one length within a run do not overlap; the standard error comes from
+resampling whole runs (windows of different lengths share data), so it says how far
+another set of runs would put k. The rounding limits it: 200 m of runs of a 4096-count
+encoder with 1e-9 m^2/m of slip give k to about 20 % (tests/test_wheel_noise.py).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.core.kinematics import wrap_angle
+
+# (left angle rad, right angle rad, x m, y m, theta rad) at one instant of a run
+Sample = tuple[float, float, float, float, float]
+WINDOW_SAMPLES = (1, 2, 4, 8, 16, 32, 64)  # window lengths, in samples
+BOOTSTRAP_RESAMPLES = 400
+REWEIGHTINGS = 3  # the first fit unweighted, then weighted by the one before
+
+
+@dataclass(frozen=True)
+class WheelNoiseFit:
+    k_left: float  # m^2 per m (clipped at 0)
+    k_right: float
+    stderr_left: float  # from resampling the runs
+    stderr_right: float
+    rounding_left: float  # m^2: the residual variance of a window of no length
+    rounding_right: float
+    windows: int  # per wheel, over every length
+    distance: float  # m driven, per wheel, over every run
+
+
+def true_wheel_travel(before: Sample, after: Sample, separation: float) -> tuple[float, float]:
+    """What the left and right wheels rolled between two samples, from the true poses:
+    the signed arc of the axle's centre, minus and plus half the separation times the turn."""
+    _, _, x0, y0, theta0 = before
+    _, _, x1, y1, theta1 = after
+    turn = wrap_angle(theta1 - theta0)
+    mid = theta0 + turn / 2.0
+    chord = (x1 - x0) * math.cos(mid) + (y1 - y0) * math.sin(mid)
+    arc = chord if abs(turn) < 1e-9 else chord * (turn / 2.0) / math.sin(turn / 2.0)
+    return arc - separation * turn / 2.0, arc + separation * turn / 2.0
+
+
+def _windows(runs: list[list[Sample]], radii: tuple[float, float], separation: float,
+             lengths: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """(true travel, measured minus true) per window and wheel: arrays of shape (n, 2)."""
+    travel, error = [], []
+    for run in runs:
+        for n in lengths:
+            for start in range(0, len(run) - n, n):
+                before, after = run[start], run[start + n]
+                rolled = true_wheel_travel(before, after, separation)
+                measured = (radii[0] * (after[0] - before[0]), radii[1] * (after[1] - before[1]))
+                travel.append(rolled)
+                error.append((measured[0] - rolled[0], measured[1] - rolled[1]))
+    return np.asarray(travel, dtype=float).reshape(-1, 2), np.asarray(error, dtype=float).reshape(-1, 2)
+
+
+def _slope_and_intercept(travel: np.ndarray, error: np.ndarray) -> tuple[float, float]:
+    """One wheel: the systematic fraction removed, the squared residuals as k |ds| + q, by
+    least squares weighted with the variance the line predicts (a squared residual's
+    spread grows with its expectation: unweighted, the few long windows would decide)."""
+    scale = float(np.dot(error, travel) / np.dot(travel, travel)) if np.any(travel) else 0.0
+    squared = (error - scale * travel) ** 2
+    design = np.column_stack([np.abs(travel), np.ones_like(travel)])
+    weights = np.ones_like(squared)
+    for _ in range(REWEIGHTINGS):
+        (slope, intercept), *_ = np.linalg.lstsq(design * weights[:, None], squared * weights, rcond=None)
+        predicted = np.maximum(design @ np.array([max(slope, 0.0), max(intercept, 0.0)]), 1e-30)
+        weights = 1.0 / predicted  # rows scaled by 1/variance: weights 1/variance^2 in the sum of squares
+    return float(slope), float(intercept)
+
+
+def fit_wheel_noise(runs: list[list[Sample]], radius_left: float, radius_right: float, separation: float, *,
+                    lengths: tuple[int, ...] = WINDOW_SAMPLES, seed: int = 0) -> WheelNoiseFit:
+    """k_left and k_right from `runs` (each at least two samples), with the geometry the
+    odometry believes (its calibration: a radius off shows as the systematic part)."""
+    runs = [run for run in runs if len(run) >= 2]
+    if len(runs) < 2:
+        raise ValueError("the wheel noise needs at least two runs of two samples or more")
+    radii = (radius_left, radius_right)
+    per_run = [_windows([run], radii, separation, lengths) for run in runs]
+
+    def fit(indices) -> list[tuple[float, float]]:
+        travel = np.concatenate([per_run[i][0] for i in indices])
+        error = np.concatenate([per_run[i][1] for i in indices])
+        return [_slope_and_intercept(travel[:, wheel], error[:, wheel]) for wheel in (0, 1)]
+
+    (k_left, q_left), (k_right, q_right) = fit(range(len(runs)))
+    rng = np.random.default_rng(seed)
+    resampled = np.array([[slope for slope, _ in fit(rng.integers(0, len(runs), len(runs)))]
+                          for _ in range(BOOTSTRAP_RESAMPLES)])
+    windows = sum(len(travel) for travel, _ in per_run)
+    distance = float(sum(abs(true_wheel_travel(run[0], run[-1], separation)[0]) for run in runs))
+    return WheelNoiseFit(k_left=max(k_left, 0.0), k_right=max(k_right, 0.0),
+                         stderr_left=float(np.std(resampled[:, 0])), stderr_right=float(np.std(resampled[:, 1])),
+                         rounding_left=q_left, rounding_right=q_right, windows=windows, distance=distance)

@@ -1,0 +1,68 @@
+"""k_left and k_right from repeated straight runs (shared/core/wheel_noise.py), on runs
+made by the sim's own noise model (services/nodes/sim/realism.py) in closed form: the
+slip's variance per metre comes back, the encoders' rounding goes into the intercept."""
+
+from __future__ import annotations
+
+import math
+import random
+
+import pytest
+
+from services.nodes.sim.realism import Imperfections
+from shared.contract.realism import Realism
+from shared.core.wheel_noise import fit_wheel_noise, true_wheel_travel
+
+RADIUS, SEPARATION = 0.05, 0.32
+TICK_M = 0.0025  # m per tick at full drive speed
+
+
+def straight_runs(realism: Realism, runs: int = 20, length: float = 10.0, every: int = 15) -> list[list[tuple]]:
+    """Runs along x, each at its own speed (as `calibrate` drives them), through the sim's
+    encoders: samples (left, right, x, y, theta) every `every` ticks."""
+    rng = random.Random(1)
+    out = []
+    for run in range(runs):
+        encoders = Imperfections(Realism(encoder_counts=realism.encoder_counts, slip=realism.slip, seed=run),
+                                 (RADIUS, RADIUS))
+        step = TICK_M * rng.uniform(0.5, 1.0)
+        samples = []
+        for tick in range(int(length / step) + 1):
+            left, right = encoders.measure([tick * step / RADIUS] * 2)
+            if tick % every == 0:
+                samples.append((left, right, tick * step, 0.0, 0.0))
+        out.append(samples)
+    return out
+
+
+@pytest.mark.parametrize("slip, counts", [(1e-9, 4096), (1e-8, 4096), (1e-7, 512)])
+def test_the_slip_per_metre_comes_back_within_its_standard_error(slip, counts):
+    fit = fit_wheel_noise(straight_runs(Realism(encoder_counts=counts, slip=slip)), RADIUS, RADIUS, SEPARATION)
+    for k, stderr in ((fit.k_left, fit.stderr_left), (fit.k_right, fit.stderr_right)):
+        assert abs(k - slip) < 3 * stderr, (k, stderr, slip)
+        assert stderr < 0.35 * slip  # 200 m pin it to about a fifth of itself: the rounding limits it
+    # The rounding of two whole-count readings: (2 pi r / counts)^2 / 6 for each window.
+    rounding = (2 * math.pi * RADIUS / counts) ** 2 / 6
+    assert fit.rounding_left == pytest.approx(rounding, rel=0.5)
+    assert fit.distance == pytest.approx(20 * 10.0, rel=0.01)
+
+
+def test_exact_encoders_give_no_noise_and_rounding_alone_gives_no_slip():
+    exact = fit_wheel_noise(straight_runs(Realism()), RADIUS, RADIUS, SEPARATION)
+    assert exact.k_left == exact.k_right == 0.0 or max(exact.k_left, exact.k_right) < 1e-15
+    rounding_only = fit_wheel_noise(straight_runs(Realism(encoder_counts=4096)), RADIUS, RADIUS, SEPARATION)
+    assert max(rounding_only.k_left, rounding_only.k_right) < 3 * max(rounding_only.stderr_left, 1e-12) + 2e-10
+
+
+def test_the_true_wheel_travel_of_an_arc_and_a_spin():
+    # A quarter circle of radius 1 m to the left: the axle's centre rolls pi/2 m.
+    left, right = true_wheel_travel((0, 0, 0.0, 0.0, 0.0), (0, 0, 1.0, 1.0, math.pi / 2), SEPARATION)
+    assert (left + right) / 2 == pytest.approx(math.pi / 2)
+    assert right - left == pytest.approx(SEPARATION * math.pi / 2)
+    left, right = true_wheel_travel((0, 0, 0.0, 0.0, 0.0), (0, 0, 0.0, 0.0, 1.0), SEPARATION)  # a spin in place
+    assert (left, right) == pytest.approx((-SEPARATION / 2, SEPARATION / 2))
+
+
+def test_too_few_runs_is_a_clear_error():
+    with pytest.raises(ValueError, match="at least two runs"):
+        fit_wheel_noise([[(0, 0, 0, 0, 0), (1, 1, 0.05, 0, 0)]], RADIUS, RADIUS, SEPARATION)
