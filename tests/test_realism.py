@@ -36,6 +36,17 @@ def test_quantised_encoders_report_whole_counts_never_ahead_of_the_wheel():
     assert increments == {0, 1}  # a count at a time, as a real encoder
 
 
+def test_what_the_noisy_encoders_and_motors_report_goes_on_the_wire():
+    """Plain floats, whichever error sources are on (numpy's would not encode: a sim with
+    slip and exact encoders once crashed on its first batch)."""
+    for realism in (Realism(slip=1e-9), Realism(encoder_counts=512, slip=1e-7), Realism(motor_noise=0.05)):
+        imperfections = Imperfections(realism, RADII)
+        readings = [imperfections.measure([0.01 * i, 0.02 * i]) for i in range(3)]
+        rates = imperfections.track(3.0, 3.0)
+        assert all(type(value) is float for value in [*sum(readings, []), *rates]), realism
+        msgspec.msgpack.encode([readings, rates])
+
+
 def test_slip_grows_the_variance_of_measured_travel_with_the_distance_rolled():
     slip, rolled, ticks, runs = 1e-6, 0.06, 50, 2000  # rad per tick: 3 mm at r = 0.05 m
     ends = []

@@ -5,7 +5,6 @@ slip's variance per metre comes back, the encoders' rounding goes into the inter
 from __future__ import annotations
 
 import math
-import random
 
 import pytest
 
@@ -17,20 +16,21 @@ RADIUS, SEPARATION = 0.05, 0.32
 TICK_M = 0.0025  # m per tick at full drive speed
 
 
-def straight_runs(realism: Realism, runs: int = 20, length: float = 10.0, every: int = 15) -> list[list[tuple]]:
-    """Runs along x, each at its own speed (as `calibrate` drives them), through the sim's
-    encoders: samples (left, right, x, y, theta) every `every` ticks."""
-    rng = random.Random(1)
-    out = []
+def straight_runs(realism: Realism, runs: int = 20, length: float = 10.0) -> list[list[tuple]]:
+    """Runs along x at one steady speed (as `calibrate` drives them: the hardest case for
+    the rounding, which then repeats), through the sim's encoders: a sample
+    (left, right, x, y, theta) per tick, each run starting where the last one's wheels
+    stopped."""
+    out, start = [], 0.0
     for run in range(runs):
         encoders = Imperfections(Realism(encoder_counts=realism.encoder_counts, slip=realism.slip, seed=run),
                                  (RADIUS, RADIUS))
-        step = TICK_M * rng.uniform(0.5, 1.0)
         samples = []
-        for tick in range(int(length / step) + 1):
-            left, right = encoders.measure([tick * step / RADIUS] * 2)
-            if tick % every == 0:
-                samples.append((left, right, tick * step, 0.0, 0.0))
+        for tick in range(int(length / TICK_M) + 1):
+            angle = start + tick * TICK_M / RADIUS
+            left, right = encoders.measure([angle, angle])
+            samples.append((left, right, tick * TICK_M, 0.0, 0.0))
+        start = angle
         out.append(samples)
     return out
 

@@ -11,7 +11,7 @@ and ground truth. Then:
    standard errors;
 3. UMBmark: n clockwise and n counter-clockwise squares driven on odometry, before and
    after its correction;
-4. the wheels' noise: repeated straight runs, each at its own speed, for k_L and k_R of
+4. the wheels' noise: repeated straight runs, for k_L and k_R of
    the odometry's covariance (shared/core/wheel_noise.py);
 5. a report: each method's parameters and the odometry error it gives on a held-out
    path none was fitted on (one lap of the seed's rectangle);
@@ -62,8 +62,7 @@ SEED_RATE, SEED_DURATION = 1.0, 4.0  # rad/s, s: the seed's experiment
 # The wheels' noise: straight runs this long, as many; long, because over short ones the
 # encoders' rounding (tens of um per reading) swamps the slip (tens of um per metre).
 NOISE_RUNS, NOISE_LENGTH_M = 20, 10.0  # 200 m: k to about 20 % (the rounding limits it)
-NOISE_SAMPLE_TICKS = 15  # a sample of encoders and truth every quarter second
-NOISE_SPEEDS = (0.5, 1.0)  # of the drive speed: each run its own, so the rounding falls differently
+
 SIM_START_TIMEOUT_S = 30.0
 
 
@@ -264,18 +263,19 @@ class Calibration:
     # -- 4. the wheels' noise ------------------------------------------------------------
 
     def wheel_noise(self, params: RobotParams, runs: int, length: float, rng: random.Random) -> WheelNoiseFit:
-        """k_L and k_R from `runs` straight runs of `length` m, each at its own speed, with
-        the geometry `params` believes (the least-squares one)."""
+        """k_L and k_R from `runs` straight runs of `length` m at the drive speed (one speed:
+        a wheel's effective radius may depend on it), with the geometry `params` believes
+        (the least-squares one)."""
         samples = []
         for i in range(runs):
             self.reset()
-            rate = DRIVE_WHEEL_SPEED * rng.uniform(*NOISE_SPEEDS)
             trace = [self.driver.snapshot()]
-            segment = self.driver.drive(rate, rate, length / (rate * params.mean_radius), trace=trace)
+            segment = self.driver.drive(DRIVE_WHEEL_SPEED, DRIVE_WHEEL_SPEED,
+                                        length / (DRIVE_WHEEL_SPEED * params.mean_radius), trace=trace)
             if self.checks["noise runs"].clean(f"run {i + 1}", segment.contacts):
                 samples.append([(s.joints.position[0], s.joints.position[1], s.truth.x, s.truth.y, s.truth.theta)
-                                for s in trace[::NOISE_SAMPLE_TICKS]])
-            self.progress(f"wheel noise: straight run {i + 1}/{runs} at {rate:.2f} rad/s")
+                                for s in trace])
+            self.progress(f"wheel noise: straight run {i + 1}/{runs}")
         return fit_wheel_noise(samples, params.radius_left, params.radius_right, params.separation,
                                seed=rng.randrange(1 << 31))
 

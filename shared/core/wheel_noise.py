@@ -2,8 +2,8 @@
 the odometry's covariance model (shared/core/covariance.py: a wheel's measured travel
 differs from what it rolled by noise of variance k |ds|).
 
-Each run is a sequence of samples (encoder angles and the true pose). Over a window of a
-run, a wheel's measured travel is its radius times its encoder increment; what it truly
+Each run is a sequence of samples (encoder angles and the true pose, every tick). Over a
+window of a run, a wheel's measured travel is its radius times its encoder increment; what it truly
 rolled follows from the true pose increment (the arc of the axle's centre, plus or minus
 half the separation times the turn). Their difference has a systematic part, a fraction
 of the travel (a radius slightly off: removed by a fit through the origin), and a random
@@ -12,7 +12,8 @@ part whose variance is k |ds| from the slip plus a constant from the encoders' r
 residuals are fitted as a straight line in the window's travel (weighted by the variance
 the line predicts, refitted): the slope is k, the intercept the rounding. Windows of
 several lengths give the line its slope: short ones are all rounding, long ones all
-slip. Windows of one length within a run do not overlap; the standard error comes from
+slip; each window a little longer at random, so that the rounding at its ends does not
+repeat with its length. Windows of one length within a run do not overlap; the standard error comes from
 resampling whole runs (windows of different lengths share data), so it says how far
 another set of runs would put k. The rounding limits it: 200 m of runs of a 4096-count
 encoder with 1e-9 m^2/m of slip give k to about 20 % (tests/test_wheel_noise.py).
@@ -29,7 +30,8 @@ from shared.core.kinematics import wrap_angle
 
 # (left angle rad, right angle rad, x m, y m, theta rad) at one instant of a run
 Sample = tuple[float, float, float, float, float]
-WINDOW_SAMPLES = (1, 2, 4, 8, 16, 32, 64)  # window lengths, in samples
+WINDOW_SAMPLES = (15, 30, 60, 120, 240, 480, 960)  # window lengths, in samples (ticks)
+JITTER_SAMPLES = 15  # each window up to this much longer, at random: see _windows
 BOOTSTRAP_RESAMPLES = 400
 REWEIGHTINGS = 3  # the first fit unweighted, then weighted by the one before
 
@@ -58,18 +60,26 @@ def true_wheel_travel(before: Sample, after: Sample, separation: float) -> tuple
     return arc - separation * turn / 2.0, arc + separation * turn / 2.0
 
 
-def _windows(runs: list[list[Sample]], radii: tuple[float, float], separation: float,
-             lengths: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
-    """(true travel, measured minus true) per window and wheel: arrays of shape (n, 2)."""
+def _windows(runs: list[list[Sample]], radii: tuple[float, float], separation: float, lengths: tuple[int, ...],
+             rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """(true travel, measured minus true) per window and wheel: arrays of shape (n, 2).
+    Each window is its nominal length plus up to JITTER_SAMPLES at random: at a steady
+    speed the encoders' rounding at a window's two ends would otherwise repeat with the
+    length (its variance a function of the length: a false slope)."""
     travel, error = [], []
     for run in runs:
         for n in lengths:
-            for start in range(0, len(run) - n, n):
-                before, after = run[start], run[start + n]
+            start = 0
+            while True:
+                end = start + n + int(rng.integers(0, JITTER_SAMPLES + 1))
+                if end >= len(run):
+                    break
+                before, after = run[start], run[end]
                 rolled = true_wheel_travel(before, after, separation)
                 measured = (radii[0] * (after[0] - before[0]), radii[1] * (after[1] - before[1]))
                 travel.append(rolled)
                 error.append((measured[0] - rolled[0], measured[1] - rolled[1]))
+                start = end
     return np.asarray(travel, dtype=float).reshape(-1, 2), np.asarray(error, dtype=float).reshape(-1, 2)
 
 
@@ -90,13 +100,15 @@ def _slope_and_intercept(travel: np.ndarray, error: np.ndarray) -> tuple[float, 
 
 def fit_wheel_noise(runs: list[list[Sample]], radius_left: float, radius_right: float, separation: float, *,
                     lengths: tuple[int, ...] = WINDOW_SAMPLES, seed: int = 0) -> WheelNoiseFit:
-    """k_left and k_right from `runs` (each at least two samples), with the geometry the
-    odometry believes (its calibration: a radius off shows as the systematic part)."""
+    """k_left and k_right from `runs` (each at least two samples; a sample per control
+    tick), with the geometry the odometry believes (its calibration: a radius off shows
+    as the systematic part); `seed`: the windows' jitter and the resampling."""
     runs = [run for run in runs if len(run) >= 2]
     if len(runs) < 2:
         raise ValueError("the wheel noise needs at least two runs of two samples or more")
     radii = (radius_left, radius_right)
-    per_run = [_windows([run], radii, separation, lengths) for run in runs]
+    rng = np.random.default_rng(seed)
+    per_run = [_windows([run], radii, separation, lengths, rng) for run in runs]
 
     def fit(indices) -> list[tuple[float, float]]:
         travel = np.concatenate([per_run[i][0] for i in indices])
@@ -104,7 +116,6 @@ def fit_wheel_noise(runs: list[list[Sample]], radius_left: float, radius_right: 
         return [_slope_and_intercept(travel[:, wheel], error[:, wheel]) for wheel in (0, 1)]
 
     (k_left, q_left), (k_right, q_right) = fit(range(len(runs)))
-    rng = np.random.default_rng(seed)
     resampled = np.array([[slope for slope, _ in fit(rng.integers(0, len(runs), len(runs)))]
                           for _ in range(BOOTSTRAP_RESAMPLES)])
     windows = sum(len(travel) for travel, _ in per_run)

@@ -45,7 +45,7 @@ class Imperfections:
         sigma = self.realism.motor_noise
         if sigma == 0.0:
             return left, right
-        noise = self._motor_rng.standard_normal(2)
+        noise = self._motor_rng.standard_normal(2).tolist()  # Python floats: they go on the wire
         return left * (1.0 + sigma * noise[0]), right * (1.0 + sigma * noise[1])
 
     def measure(self, true_angles: list[float]) -> list[float]:
@@ -56,7 +56,7 @@ class Imperfections:
             self._true, self._measured = list(true_angles), list(true_angles)
         slip = self.realism.slip
         if slip > 0.0:
-            noise = self._encoder_rng.standard_normal(2)
+            noise = self._encoder_rng.standard_normal(2).tolist()
         for wheel, angle in enumerate(true_angles):
             rolled = angle - self._true[wheel]
             self._measured[wheel] += rolled
