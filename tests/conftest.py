@@ -29,6 +29,7 @@ from shared.contract.messages import (
     odometry_rows,
     state_rows,
 )
+from shared.mesh.batch_history import fetch_history
 from shared.mesh.bus import Bus
 from shared.mesh.lockstep import LockstepParticipant
 from shared.mesh.session import build_config, free_port, open_session
@@ -131,7 +132,10 @@ def run_up_and_mission(tmp_path: Path, *up_args: str, laps: int = 1,
                        record: bool = False) -> tuple[dict, list[Odometry], Tap]:
     """`wheelmesh up` (lockstep, as fast as possible; the recorder only if `record`) +
     `wheelmesh mission boxes`, with a tap on the mesh; the summary, the odometry stream
-    of the mission, and the tap."""
+    of the mission, and the tap. The stream is every row from the odometry's own history,
+    not the tap's: a subscriber in this (busy) process can lose the rows of a moment its
+    link went down, as any Zenoh subscriber can; the services fetch such rows again, and
+    so does this."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     run_dir = tmp_path / "run"
     up = ServiceProcess("up", ["up", "--endpoint", endpoint, "--run-dir", str(run_dir),
@@ -145,7 +149,8 @@ def run_up_and_mission(tmp_path: Path, *up_args: str, laps: int = 1,
         assert mission.returncode == 0, mission.stderr[-3000:]
         summary = json.loads((run_dir / "summary.json").read_text())
         start, end = summary["initial"]["stamp_ns"], summary["final"]["stamp_ns"]
-        stream = [tap.odom[s] for s in sorted(tap.odom) if start <= s <= end]
+        stream = [row for batch in fetch_history(tap.bus, tap.keys.odom_history, OdometryBatch, start - 1, end + 1)
+                  for row in odometry_rows(batch)]
     finally:
         if tap:
             tap.close()
