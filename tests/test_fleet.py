@@ -73,6 +73,7 @@ def test_true_geometry_for_every_robot_or_one():
     assert (a.separation, a.radius_left, b.separation, b.radius_left) == (0.33, 0.051, 0.34, TrueRobot().radius_left)
     for flags, reason in ((["--true-separation", "c:0.3"], "no robot 'c'"),
                           (["--true-separation", "b:x"], "not a number"),
+                          (["--true-radius-left", "inf"], "must be finite"),
                           (["--true-separation", "b:-1"], "true robot b: separation must be positive")):
         with pytest.raises(ConfigError, match=reason):
             true_robots(parser.parse_args(flags), ["a", "b"])

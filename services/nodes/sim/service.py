@@ -268,6 +268,8 @@ def true_robots(args: argparse.Namespace, names: list[str]) -> list[TrueRobot]:
                 value = float(text)
             except ValueError:
                 raise ConfigError(f"{flag} {item}: {text!r} is not a number") from None
+            if not math.isfinite(value):
+                raise ConfigError(f"{flag} {item}: must be finite")
             for name in [robot] if robot else names:
                 values[name][field_name] = value
     robots = []
