@@ -87,11 +87,6 @@ class Physics:
             self.names[body.body] = name
         self.settle()
 
-    @property
-    def robot(self) -> TrueRobot:
-        """The first robot's true geometry (the only one's, in a world of one)."""
-        return self.robots[0].robot
-
     def _add_box(self, box: Box) -> int:
         half = [s / 2.0 for s in box.size]
         shape = self._p.createCollisionShape(pybullet.GEOM_BOX, halfExtents=half)
