@@ -141,6 +141,28 @@ def machine() -> dict:
 # -- 1 and 4: the mesh against the bare loop -------------------------------------------------
 
 
+def _run_on_a_mesh(options: MeshOptions, drive: Callable[[ServiceMesh], object],
+                   then: Callable[[ServiceMesh, object], object] | None = None) -> tuple[object, dict, object]:
+    """Every service of `options` started, `drive(mesh)` run, `then(mesh, result)` asked
+    before everything stops: the result, the CPU seconds each service used for the drive,
+    and what `then` returned. The run directory goes, unless a service died (its log stays)."""
+    mesh = ServiceMesh(options)
+    mesh.start()
+    try:
+        mesh.wait_ready()
+        mesh.watch()
+        cpu_before = mesh.cpu_seconds()
+        result = drive(mesh)
+        cpu = {name: used - cpu_before.get(name, 0.0) for name, used in mesh.cpu_seconds().items()}
+        asked = then(mesh, result) if then is not None else None
+        if mesh.died is not None:
+            raise mesh.died
+    finally:
+        mesh.stop()
+    shutil.rmtree(options.run_dir, ignore_errors=True)
+    return result, cpu, asked
+
+
 def _mission_on_a_mesh(laps: int, mode: str = OPEN_LOOP, secure: str | None = None, *, record: bool = True,
                        sim_args: tuple[str, ...] = (), params: str | None = None,
                        then: Callable[[ServiceMesh, MissionSummary], object] | None = None,
@@ -148,26 +170,13 @@ def _mission_on_a_mesh(laps: int, mode: str = OPEN_LOOP, secure: str | None = No
     """Every service started, the laps driven, `then(mesh, summary)` asked before
     everything stops: the summary, the CPU seconds each service used for the mission, and
     what `then` returned."""
-    run_dir = Path(tempfile.mkdtemp(prefix="wheelmesh-bench-"))
-    options = MeshOptions(endpoint=f"{'tls' if secure else 'tcp'}/127.0.0.1:{free_port()}", run_dir=run_dir,
+    options = MeshOptions(endpoint=f"{'tls' if secure else 'tcp'}/127.0.0.1:{free_port()}",
+                          run_dir=Path(tempfile.mkdtemp(prefix="wheelmesh-bench-")),
                           realtime_factor=0.0, control_mode=mode, secure=secure, record=record,
                           sim_args=list(sim_args), params=params,
                           control_period=CLOSED_LOOP_PERIOD if mode == CLOSED_LOOP else None)
-    mesh = ServiceMesh(options)
-    mesh.start()
-    try:
-        mesh.wait_ready()
-        mesh.watch()
-        cpu_before = mesh.cpu_seconds()
-        summary = BoxesMission(mesh.bus, mesh.keys, progress=lambda _line: None).run(laps)
-        cpu = {name: used - cpu_before.get(name, 0.0) for name, used in mesh.cpu_seconds().items()}
-        asked = then(mesh, summary) if then is not None else None
-        if mesh.died is not None:
-            raise mesh.died  # its log stays in run_dir
-    finally:
-        mesh.stop()
-    shutil.rmtree(run_dir, ignore_errors=True)
-    return summary, cpu, asked
+    return _run_on_a_mesh(options, lambda mesh: BoxesMission(mesh.bus, mesh.keys, progress=lambda _line: None)
+                          .run(laps), then)
 
 
 def mesh_against_bare(mode: str, laps: int) -> dict:
@@ -330,28 +339,17 @@ def print_secure(s: dict) -> None:
 def fleet_cost(robots: int) -> dict:
     """One lap of `robots` robots in one world (the open floor, a lane each), lockstep as
     fast as possible, the recorders off: what a robot-tick costs each kind of service."""
-    run_dir = Path(tempfile.mkdtemp(prefix="wheelmesh-bench-fleet-"))
     names = [f"r{index}" for index in range(1, robots + 1)]
     options = MeshOptions(robot=names[0], robots=names if robots > 1 else [], world="open",
-                          endpoint=f"tcp/127.0.0.1:{free_port()}", run_dir=run_dir, realtime_factor=0.0, record=False)
-    mesh = ServiceMesh(options)
-    mesh.start()
-    try:
-        mesh.wait_ready()
-        mesh.watch()
-        cpu_before = mesh.cpu_seconds()
-        fleet = FleetMission(mesh.bus, mesh.fleet, progress=lambda _line: None).run(1)
-        cpu = {name: used - cpu_before.get(name, 0.0) for name, used in mesh.cpu_seconds().items()}
-        if mesh.died is not None:
-            raise mesh.died
-    finally:
-        mesh.stop()
-    shutil.rmtree(run_dir, ignore_errors=True)
+                          endpoint=f"tcp/127.0.0.1:{free_port()}", run_dir=Path(tempfile.mkdtemp(
+                              prefix="wheelmesh-bench-fleet-")), realtime_factor=0.0, record=False)
+    fleet, cpu, roles = _run_on_a_mesh(
+        options, lambda mesh: FleetMission(mesh.bus, mesh.fleet, progress=lambda _line: None).run(1),
+        lambda mesh, _fleet: {name: role for name, (_keys, role) in mesh.roles.items()})
     ticks = round(fleet.sim_time_s * CONTROL_HZ)
     per_role: dict[str, float] = {}
     for name, used in cpu.items():
-        role = mesh.roles[name][1]
-        per_role[role] = per_role.get(role, 0.0) + used
+        per_role[roles[name]] = per_role.get(roles[name], 0.0) + used
     robot_ticks = ticks * robots
     row = {"robots": robots, "sim_time_s": fleet.sim_time_s, "wall_s": fleet.wall_time_s,
            "realtime_factor": fleet.realtime_factor, "ticks": ticks,
