@@ -131,8 +131,8 @@ class Recorder(Node):
         for track in self.tracks:
             k = track.keys
             self.routes |= {
-                k.state: route(track, StateBatch, track.on_state),
-                k.odom_batch: route(track, OdometryBatch, track.on_odometry),
+                k.state: route(track, StateBatch, track.follower.on_state),
+                k.odom_batch: route(track, OdometryBatch, track.follower.on_odometry),
                 k.tf_odom_base_link: route(track, Transform, track.on_transform),
                 k.controller_status: route(track, ControllerStatus, track.on_status),
                 k.marker_added: route(track, Marker, lambda m, track=track: self._on_marker(track, m)),
@@ -147,8 +147,9 @@ class Recorder(Node):
 
     def after_event(self) -> None:
         for track in self.tracks:
-            if track.gap is not None and time.monotonic() >= track.next_gap_try:
-                track.fill_gap()
+            follower = track.follower
+            if follower.gap is not None and time.monotonic() >= follower.next_gap_try:
+                follower.fill_gap()
         if self.info is None:
             self._log_world()
         if time.monotonic() >= self.next_flush:
@@ -267,9 +268,10 @@ class Recorder(Node):
             who = f"**{track.keys.robot}**: " if len(self.tracks) > 1 else ""
             if track.mode:
                 lines.append(f"- {who}controller **{track.mode}**")
-            if track.last_tick is not None:
-                lines.append(f"- {who}recorded up to sim time {track.last_state_ns * 1e-9:.1f} s (tick "
-                             f"{track.last_tick}); {len([m for m in track.markers if parse_leg_label(m.label)])} "
+            followed = track.follower
+            if followed.last_tick is not None:
+                lines.append(f"- {who}recorded up to sim time {followed.last_state_ns * 1e-9:.1f} s (tick "
+                             f"{followed.last_tick}); {len([m for m in track.markers if parse_leg_label(m.label)])} "
                              "drive markers")
             laps = lap_figures(track.markers)
             if laps:

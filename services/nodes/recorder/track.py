@@ -1,21 +1,22 @@
-"""One robot's streams in the recording: its rows buffered as columns, the rows it missed
-fetched from the histories, its odometry error, its markers, laps and controller state.
+"""One robot's streams in the recording: its rows buffered as Rerun columns, its
+odometry error, its markers, laps and controller state.
 
-A `RobotTrack` writes only under its robot's entities (`RobotScene`); the recorder node
-(service.py) owns the recording, routes each sample to its robot's track and sends the
-buffered columns to Rerun every half second.
+A `RobotTrack` writes only under its robot's entities (`RobotScene`). The rows it is
+given come from its `StreamFollower` (follow.py: each row once, in order, gaps fetched
+from the histories); the recorder node (service.py) owns the recording, routes each
+sample to its robot's track and sends the buffered columns to Rerun every half second.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
 import rerun as rr
 
+from services.nodes.recorder.follow import StreamFollower
 from services.nodes.recorder.picture import OWN_ESTIMATE_COLORS, lap_figures
 from services.nodes.recorder.scene import (
     MARKER_COLOR,
@@ -36,15 +37,12 @@ from shared.contract.messages import (
     OdometryBatch,
     StateBatch,
     Transform,
-    rows_after,
 )
 from shared.core.figures import heading_error, position_error
 from shared.core.history import StampedHistory
-from shared.mesh.batch_history import HISTORY_ROWS, fetch_history
-from shared.mesh.bus import Bus, RequestError
+from shared.mesh.batch_history import HISTORY_ROWS
+from shared.mesh.bus import Bus
 
-GAP_RETRY_S = 1.0  # wall s between attempts to fetch missed rows (our link may still be coming back)
-GAP_GIVE_UP_S = 60.0
 # Poses kept per stream to pair truth and estimate by stamp: as many as a history fetch
 # can bring at once (a late recorder catches up on minutes of both).
 ERROR_HISTORY = HISTORY_ROWS
@@ -84,19 +82,6 @@ class Columns:
         return stamps, values
 
 
-@dataclass(frozen=True)
-class _Gap:
-    """Rows missed: state after `after_state_ns` (tick `after_tick`; None: the recorder's
-    first batch, nothing recorded before) and before `before_ns`, odometry after
-    `after_odom_ns`."""
-
-    after_state_ns: int
-    after_tick: int | None
-    after_odom_ns: int
-    before_ns: int
-    since: float  # wall clock (time.monotonic()) it was noticed
-
-
 class Recording:
     """What the tracks share: the stream, the columns waiting per entity, the timelines."""
 
@@ -132,7 +117,6 @@ class RobotTrack:
     def __init__(self, recording: Recording, bus: Bus, keys: Keys, scene: RobotScene, log: logging.Logger):
         self.recording = recording
         self.rec = recording.rec
-        self.bus = bus
         self.keys = keys
         self.scene = scene
         self.log = log
@@ -145,14 +129,10 @@ class RobotTrack:
         self.markers: list[Marker] = []
         self.laps_logged = 0  # laps whose figures are series already
         self.last_action = ""
-        self.last_state_ns = -1  # the newest row of the sim's state recorded
-        self.last_tick: int | None = None  # its tick (a gap after it is fetched from the sim's history)
-        self.last_odom_ns = -1  # the newest odometry row recorded
-        self.epoch: int | None = None  # the sim run recorded
         self.last_error: tuple[int, float, float] | None = None  # (stamp, m, rad) of odometry against truth
-        self.gap: _Gap | None = None  # rows missed, being fetched
-        self.backlog: list[StateBatch | OdometryBatch] | None = None  # what arrived meanwhile, in order
-        self.next_gap_try = 0.0
+        # The rows, each once and in order (gaps fetched from the histories): follow.py.
+        self.follower = StreamFollower(bus, keys, log, record_state=self._record_state,
+                                       record_odometry=self._record_odometry)
         self.wheel_joints: dict[str, rr.urdf.UrdfJoint] = {}  # joint name -> the URDF's joint, once it is drawn
         self.estimate_frames = (ODOM_FRAME, BASE_FRAME)  # until the transform names them
         self.uncertainty: tuple | None = None  # the newest odometry covariance not drawn yet
@@ -167,68 +147,8 @@ class RobotTrack:
         self.strips[role].extend(stamps, x=x, y=y)
         self.paths[role].extend(zip(x, y, strict=True))
 
-    def on_state(self, batch: StateBatch) -> None:
-        if batch.epoch != self.epoch:
-            if self.epoch is not None:  # a restarted sim: its time starts again at zero
-                self.log.warning("the simulator restarted (epoch %d): recording its rows from zero", batch.epoch)
-                self.last_state_ns, self.last_tick, self.last_odom_ns = -1, None, -1
-            self.epoch = batch.epoch
-        if self.backlog is not None:
-            self.backlog.append(batch)
-            return
-        fresh = [i for i, stamp in enumerate(batch.stamp_ns) if stamp > self.last_state_ns]
-        if not fresh:
-            return  # a tick published again
-        if self.last_tick is None or batch.tick[fresh[0]] > self.last_tick + 1:
-            # The first batch, or ticks missing (we were stopped, a link went down): what
-            # the sim and the odometry still have comes first; until it has come, newer
-            # batches wait in the backlog.
-            self.gap = _Gap(self.last_state_ns, self.last_tick, self.last_odom_ns, batch.stamp_ns[fresh[0]],
-                            since=time.monotonic())
-            self.backlog = [batch]
-            self.fill_gap()
-            return
-        self._record_state(batch)
-
-    def fill_gap(self) -> None:
-        gap = self.gap
-        try:
-            states = fetch_history(self.bus, self.keys.sim_history, StateBatch, gap.after_state_ns, gap.before_ns)
-            odometry = [] if gap.after_tick is None else fetch_history(self.bus, self.keys.odom_history, OdometryBatch,
-                                                          gap.after_odom_ns)
-        except RequestError as exc:
-            if time.monotonic() - gap.since < GAP_GIVE_UP_S:
-                self.log.info("rows missed before sim time %.3f s not fetched yet (%s): trying again",
-                              gap.before_ns * 1e-9, exc)
-                self.next_gap_try = time.monotonic() + GAP_RETRY_S
-                return
-            self.log.warning("could not fetch the rows missed before sim time %.3f s: %s", gap.before_ns * 1e-9, exc)
-            states, odometry = [], []
-        if states and gap.after_tick is not None and states[0].tick[0] > gap.after_tick + 1:
-            # The oldest row the sim still has is later than the gap's start.
-            self.bus.count_missed("state rows (beyond the sim's history)", states[0].tick[0] - gap.after_tick - 1)
-        for batch in states:
-            self._record_state(batch)
-        for batch in odometry:
-            self._record_odometry(batch)
-        self.log.info("caught up on %d state and %d odometry row(s) of %s before sim time %.3f s",
-                      sum(len(b.stamp_ns) for b in states), sum(len(b.stamp_ns) for b in odometry),
-                      self.keys.sim_history, gap.before_ns * 1e-9)
-        backlog, self.backlog, self.gap = self.backlog, None, None
-        first_tick = next(b for b in backlog if isinstance(b, StateBatch)).tick[0]
-        if self.last_tick is None or first_tick > self.last_tick + 1:
-            if gap.after_tick is not None:
-                self.bus.count_missed("state rows (beyond the sim's history)", first_tick - self.last_tick - 1)
-            self.last_tick = first_tick - 1  # recorded as a hole (or the start), not looked for again
-        for batch in backlog:
-            (self.on_state if isinstance(batch, StateBatch) else self.on_odometry)(batch)
-
-    def _record_state(self, batch: StateBatch) -> None:
-        fresh = [i for i, stamp in enumerate(batch.stamp_ns) if stamp > self.last_state_ns]
-        if not fresh:
-            return
-        self.last_state_ns, self.last_tick = batch.stamp_ns[-1], batch.tick[-1]
-        first = fresh[0]  # rows are in time order: the fresh ones are the last
+    def _record_state(self, batch: StateBatch, first: int) -> None:
+        """The rows of `batch` from `first` on (the follower's fresh rows) as columns."""
         stamps = batch.stamp_ns[first:]
         x, y, theta = batch.x[first:], batch.y[first:], batch.theta[first:]
         self._poses("true", self.scene.truth, stamps, x, y, theta)
@@ -244,26 +164,8 @@ class RobotTrack:
                 self.recording.columns(self.scene.wheel(joint)).extend([batch.stamp_ns[i] for i in drawn],
                                                                        angle=[positions[i] for i in drawn])
 
-    def on_odometry(self, batch: OdometryBatch) -> None:
-        if not batch.stamp_ns:  # a reset's state (OdometryBatch.resume): no pose to draw
-            return
-        if self.backlog is not None:
-            self.backlog.append(batch)
-            return
-        if self.last_odom_ns < 0 and batch.stamp_ns[0] > 0:  # the first: what the odometry has from before
-            try:
-                for earlier in fetch_history(self.bus, self.keys.odom_history, OdometryBatch, -1, batch.stamp_ns[0]):
-                    self._record_odometry(earlier)
-            except RequestError as exc:
-                self.log.warning("no odometry history before sim time %.3f s: %s", batch.stamp_ns[0] * 1e-9, exc)
-        self._record_odometry(batch)
-
     def _record_odometry(self, batch: OdometryBatch) -> None:
-        if batch.stamp_ns and batch.stamp_ns[0] <= self.last_odom_ns:  # fetched already, or an older run's
-            batch = rows_after([batch], self.last_odom_ns, len(batch.stamp_ns))
-            if not batch.stamp_ns:
-                return
-        self.last_odom_ns = batch.stamp_ns[-1]
+        """Odometry rows the follower has not given before, as columns."""
         if batch.pose_covariance:  # the newest, drawn at the next flush
             self.uncertainty = (batch.stamp_ns[-1], batch.x[-1], batch.y[-1], batch.pose_covariance[-1])
         self._poses("estimated", self.scene.estimate, batch.stamp_ns, batch.x, batch.y, batch.theta)
