@@ -22,7 +22,7 @@ from shared.mesh.session import Interrupted, ZenohConfigError
 
 COMMANDS: dict[str, tuple[str, str]] = {
     # mesh nodes
-    "sim": ("services.nodes.sim.service", "the PyBullet simulator: wheel commands in; clock, joints, truth out"),
+    "sim": ("services.nodes.sim.command", "the PyBullet simulator: wheel commands in; clock, joints, truth out"),
     "odometry": ("services.nodes.odometry", "odometry estimator: joint states in; odom and odom->base_link out"),
     "controller": ("services.nodes.controller",
                    "wheel controller: goals in; wheel commands out (open or closed loop)"),

@@ -13,9 +13,10 @@ import threading
 
 import pytest
 
+from services.nodes.sim.command import add_arguments, true_robots
 from services.nodes.sim.physics import Physics
 from services.nodes.sim.robot import TrueRobot
-from services.nodes.sim.service import Pacing, Simulator, add_arguments, true_robots
+from services.nodes.sim.service import Pacing, Simulator
 from services.tools.fleet_mission import FleetMission
 from services.tools.supervision import MeshOptions, ServiceMesh
 from shared.contract.course import LAP_LENGTH, MAX_ROBOTS, lap_goals, start_poses
