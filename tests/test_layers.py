@@ -82,7 +82,8 @@ def violation(importer: str, imported: str) -> str | None:
     if layer == "services.tools":
         if within(imported, "services.nodes"):
             return "a tool reaches nodes only by starting them as processes"
-        if importer in COMMAND_MODULES and imported in COMMAND_MODULES:
+        # (A command that is a package imports its own modules: `from services.tools.bench import overhead`.)
+        if importer in COMMAND_MODULES and imported in COMMAND_MODULES and imported != importer:
             return "a command imports no other command (share a procedure module instead)"
         return None if within(imported, "shared") or within(imported, "services.tools") else "tools import shared"
     return None if imported == importer else f"{importer}: package files import nothing of the project"
