@@ -593,7 +593,7 @@ def test_the_mission_ends_at_the_tick_its_last_goal_ended_whatever_statuses_arri
     0.5 s of sim time) can arrive in one drain. The end instant counts from the goal's end,
     not from the newest status: a robot at rest creeps in PyBullet, so a later instant is
     another pose (two lockstep laps were not bit-identical under load)."""
-    from services.tools.boxes_mission import SETTLE_S, BoxesMission
+    from services.tools.boxes_mission import SETTLE_S, BoxesMission, MissionPlan, MissionStart
     from shared.contract.messages import ControllerStatus, Goal, GoalsReply, Marker, MarkerList, Pose2D
 
     fake = FakeBus()
@@ -607,20 +607,21 @@ def test_the_mission_ends_at_the_tick_its_last_goal_ended_whatever_statuses_arri
     fake.responders[KEYS.markers_mark] = mark
     fake.responders[KEYS.markers] = lambda _request: MarkerList(markers=[
         Marker(index=0, stamp_ns=2_000_000_000, label="only", odom=Pose2D(), truth=Pose2D())])
-    mission.goals, mission.laps, mission.timeout = [Goal(x=1.0, y=0.0, label="only")], 1, 10.0
-    mission.reply = GoalsReply(accepted=1, queue_length=1, goals_total=1, instance=7)
-    mission.start_ns, mission.odom_start, mission.markers_before = 1_000_000_000, (0.0, 0.0, 0.0), 0
+    plan = MissionPlan(laps=1, goals=[Goal(x=1.0, y=0.0, label="only")], timeout_s=10.0, ready_timeout_s=10.0,
+                       markers_before=0)
+    started = MissionStart(start_ns=1_000_000_000, odom_start=(0.0, 0.0, 0.0),
+                           reply=GoalsReply(accepted=1, queue_length=1, goals_total=1, instance=7))
 
     def status(stamp_ns: int, done: int) -> ControllerStatus:
         return ControllerStatus(stamp_ns=stamp_ns, mode="open-loop", queue_length=0,
                                 current_action="idle" if done else "FORWARD", goals_done=done, goals_total=1,
                                 actions_done=done, left=0.0, right=0.0, instance=7)
 
-    fake.put(KEYS.controller_status, status(mission.start_ns, 0))
-    mission._take_status()  # as prepare() does: the controller is there
+    fake.put(KEYS.controller_status, status(started.start_ns, 0))
+    mission.watch.take()  # as prepare() does: the controller is there
     ended_ns = 2_000_000_000
     for stamp in (ended_ns, ended_ns + 500_000_000, ended_ns + 1_000_000_000):
         fake.put(KEYS.controller_status, status(stamp, 1))  # in the inbox together before the mission looks
-    summary = mission.drive()
-    assert [m.stamp_ns for m in marks] == [mission.start_ns, ended_ns + int(SETTLE_S * 1e9)]
+    summary = mission.drive(plan, started)
+    assert [m.stamp_ns for m in marks] == [started.start_ns, ended_ns + int(SETTLE_S * 1e9)]
     assert summary.final.stamp_ns == ended_ns + int(SETTLE_S * 1e9)

@@ -17,7 +17,7 @@ import sys
 import time
 from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
 
-from services.tools.boxes_mission import BoxesMission, print_report
+from services.tools.boxes_mission import BoxesMission, MissionPlan, MissionStart, print_report
 from shared.contract.course import start_poses
 from shared.contract.keys import Keys
 from shared.contract.messages import SimInfo
@@ -42,17 +42,15 @@ class FleetMission:
             missions = [BoxesMission(self.bus, keys, start=start,
                                      progress=lambda line, name=keys.robot: self.progress(f"{name}: {line}"))
                         for keys, start in zip(self.fleet, start_poses(info.world, len(self.fleet)), strict=True)]
-            for mission in missions:
-                mission.prepare(laps, timeout, ready_timeout)
+            plans = [mission.prepare(laps, timeout, ready_timeout) for mission in missions]
             # One robot's hold holds the world: the barrier covers every robot's participants.
             with LockstepHold(self.bus, self.fleet[0], "mission") as now_ns:
-                world_ns = missions[0].place(now_ns, fresh_world=True)
-                for mission in missions[1:]:
-                    mission.place(world_ns, fresh_world=False)
-                for mission in missions:
-                    mission.hand_goals(world_ns)
+                world_ns = missions[0].place(plans[0], now_ns, fresh_world=True)
+                for mission, plan in zip(missions[1:], plans[1:], strict=True):
+                    mission.place(plan, world_ns, fresh_world=False)
+                starts = [mission.hand_goals(plan, world_ns) for mission, plan in zip(missions, plans, strict=True)]
             wall_start = time.monotonic()
-            summaries = self._drive_all(missions)
+            summaries = self._drive_all(missions, plans, starts)
         except Interrupted as exc:
             self.progress(str(exc))
             return None
@@ -61,11 +59,13 @@ class FleetMission:
         return FleetSummary(robots={summary.robot: summary for summary in summaries}, sim_time_s=sim,
                             wall_time_s=wall, realtime_factor=sim / wall if wall > 0 else None)
 
-    def _drive_all(self, missions: list[BoxesMission]) -> list[MissionSummary]:
+    def _drive_all(self, missions: list[BoxesMission], plans: list[MissionPlan],
+                   starts: list[MissionStart]) -> list[MissionSummary]:
         """Each robot's `drive` on its own thread; the first failure stops the others
         (through the bus's stop) and is raised."""
         with ThreadPoolExecutor(max_workers=len(missions), thread_name_prefix="robot") as pool:
-            futures = [pool.submit(mission.drive) for mission in missions]
+            futures = [pool.submit(mission.drive, plan, started)
+                       for mission, plan, started in zip(missions, plans, starts, strict=True)]
             wait(futures, return_when=FIRST_EXCEPTION)
             failures = [f.exception() for f in futures if f.done() and f.exception() is not None
                         and not isinstance(f.exception(), Interrupted)]
