@@ -91,13 +91,15 @@ class FakeBus(Bus):
     def publisher(self, key: str, *, must_arrive: bool = True) -> FakePublisher:
         return FakePublisher(self, key)
 
-    def _subscribe_decoded(self, key: str, message_type: type[Message], deliver: Callable[[str, Any], None]) -> Any:
+    def _subscribe_decoded(self, key: str, message_type: type[Message], deliver: Callable, *, keyed: bool) -> Any:
         decoder = msgspec.msgpack.Decoder(message_type)
 
         def on_put(sample_key: str, payload: bytes) -> None:
             message = self.decode(RawSample(sample_key, payload), decoder)
-            if message is not None:
+            if message is not None and keyed:
                 deliver(sample_key, message)
+            elif message is not None:
+                deliver(message)
 
         self._subscribers.append((zenoh.KeyExpr(key), on_put))
         return on_put

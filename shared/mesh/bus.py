@@ -105,8 +105,9 @@ class QueryEvent:
             self.query.drop()
 
 
-@dataclass(frozen=True)
-class RawSample:
+# The per-sample objects are msgspec structs: a frozen dataclass's __init__ measured 0.57 us
+# here against 0.11 us, on a path that runs for every sample (each message is ~4 us).
+class RawSample(msgspec.Struct, frozen=True):
     """A sample handed over undecoded, for a node that decodes on its own thread."""
 
     key: str
@@ -123,8 +124,7 @@ class Answer:
     error: str | None = None
 
 
-@dataclass(frozen=True)
-class Keyed:
+class Keyed(msgspec.Struct, frozen=True):
     """A decoded message with the key it arrived on (e.g. to name its sender by the key)."""
 
     key: str
@@ -141,14 +141,27 @@ class BoundedCounter(Counter):
     def __missing__(self, key: str) -> int:
         return 0
 
-    def __setitem__(self, key: str, value: int) -> None:
-        if key not in self and len(self) >= self.MAX_COUNTED_KEYS:
-            # A new key counts from zero, so `value` is what `+=` added.
-            key, value = self.OTHER_KEYS, self.get(self.OTHER_KEYS, 0) + value
-        super().__setitem__(key, value)
+    def add(self, key: str, count: int = 1) -> int:
+        """`count` more of `key` (or of OTHER_KEYS, once the keys are full): its total.
+        A method rather than `+=` through an overridden __setitem__, which cost twice as
+        much on the path of every sample."""
+        value = self.get(key)
+        if value is None:
+            if len(self) >= self.MAX_COUNTED_KEYS:
+                key = self.OTHER_KEYS
+            value = self.get(key, 0)
+        value += count
+        dict.__setitem__(self, key, value)
+        return value
 
 
 MIN_WAIT_S = 0.001  # the shortest wait `take` makes (see there)
+_PUT = zenoh.SampleKind.PUT
+
+
+def _fixed_key(key: str) -> str | None:
+    """`key` if it names one key (no wildcard: `*`, `**`, `$*`), else None."""
+    return None if "*" in key else key
 
 
 def take(inbox: queue.SimpleQueue, timeout: float) -> Any:
@@ -196,7 +209,7 @@ class Bus:
 
     def subscribe(self, key: str, message_type: type[M], handler: Callable[[M], None]) -> Any:
         """Call `handler(message)` on Zenoh's thread for each well-formed sample on `key`."""
-        return self._subscribe_decoded(key, message_type, lambda _key, message: handler(message))
+        return self._subscribe_decoded(key, message_type, handler, keyed=False)
 
     def subscribe_to(self, key: str, message_type: type[M], inbox: queue.SimpleQueue) -> Any:
         """Put each well-formed message on `key` into `inbox` (never blocks)."""
@@ -204,16 +217,29 @@ class Bus:
 
     def subscribe_keyed(self, key: str, message_type: type[M], inbox: queue.SimpleQueue) -> Any:
         """Put each well-formed message on `key` into `inbox` as `Keyed(key, message)`."""
-        return self._subscribe_decoded(key, message_type, lambda sample_key, message: inbox.put(
-            Keyed(sample_key, message)))
+        put = inbox.put
+        return self._subscribe_decoded(key, message_type, lambda sample_key, message: put(Keyed(sample_key, message)),
+                                       keyed=True)
 
-    def _subscribe_decoded(self, key: str, message_type: type[M], deliver: Callable[[str, M], None]) -> Any:
-        """`deliver(sample key, message)` on Zenoh's thread for each well-formed sample."""
+    def _subscribe_decoded(self, key: str, message_type: type[M], deliver: Callable, *, keyed: bool) -> Any:
+        """`deliver(sample key, message)` (`keyed`), else `deliver(message)`, on Zenoh's
+        thread for each well-formed sample. This runs for every sample the node gets:
+        nothing in it that is not needed (each call and object costs ~0.1-0.5 us, a small
+        message ~4 us in all)."""
         decoder = msgspec.msgpack.Decoder(message_type)
+        fixed_key = _fixed_key(key)
+        take_sample, decode = self._take_sample, self._decode
 
-        def on_sample(sample: zenoh.Sample) -> None:
-            if (raw := self._put_sample(sample)) is not None and (message := self.decode(raw, decoder)) is not None:
-                deliver(raw.key, message)
+        if keyed:
+            def on_sample(sample: zenoh.Sample) -> None:
+                if (taken := take_sample(sample, fixed_key)) is not None and (
+                        message := decode(*taken, decoder)) is not None:
+                    deliver(taken[0], message)
+        else:
+            def on_sample(sample: zenoh.Sample) -> None:
+                if (taken := take_sample(sample, fixed_key)) is not None and (
+                        message := decode(*taken, decoder)) is not None:
+                    deliver(message)
 
         return self._declare(self.session.declare_subscriber(key, on_sample))
 
@@ -221,9 +247,11 @@ class Bus:
         """Put every sample on `key` into `inbox` undecoded, as a `RawSample`; the node
         decodes it on its own thread with `decode`, which counts it."""
 
+        fixed_key = _fixed_key(key)
+
         def on_sample(sample: zenoh.Sample) -> None:
-            if (raw := self._put_sample(sample)) is not None:
-                inbox.put(raw)
+            if (taken := self._take_sample(sample, fixed_key)) is not None:
+                inbox.put(RawSample(*taken))
 
         self._declared.append(self.session.declare_subscriber(key, on_sample))
 
@@ -235,47 +263,49 @@ class Bus:
     def count_missed(self, what: str, count: int) -> None:
         """`count` more inputs of kind `what` lost for good (counted in stats, logged)."""
         with self._lock:
-            self.missed[what] += count
-            total = self.missed[what]
+            total = self.missed.add(what, count)
         log.warning("%d lost for good on %s (%d so far)", count, what, total)
 
-    def _put_sample(self, sample: zenoh.Sample) -> RawSample | None:
-        """A PUT sample's key and bytes, None for a delete or an oversized one (counted).
-        Each of a zenoh-python sample's attributes is a call into Rust that builds a new
-        object, so each is read once (the payload was read twice: typed throughput of small
-        messages measured 0.41x that of bare zenoh-python with the same decode)."""
-        if sample.kind != zenoh.SampleKind.PUT:
+    def _take_sample(self, sample: zenoh.Sample, fixed_key: str | None = None) -> tuple[str, bytes] | None:
+        """A PUT sample's key and bytes, None for a delete or an oversized one (counted);
+        `fixed_key`: the subscription's key when it has no wildcard (every sample's key is
+        then that one). Each of a zenoh-python sample's attributes is a call into Rust that
+        builds a new object, so each is read once, and none that is not needed (the payload
+        was read twice: typed throughput of small messages measured 0.41x that of bare
+        zenoh-python with the same decode)."""
+        if sample.kind != _PUT:
             return None
-        payload = sample.payload
-        size = len(payload)
-        if size > MAX_PAYLOAD_BYTES:
+        payload = sample.payload.to_bytes()  # (Zenoh holds the sample whole already: a copy, then the check)
+        if len(payload) > MAX_PAYLOAD_BYTES:
             self.count_malformed(f"{sample.key_expr} (oversized)",
-                                 f"{size} bytes, at most {MAX_PAYLOAD_BYTES}: dropped")
+                                 f"{len(payload)} bytes, at most {MAX_PAYLOAD_BYTES}: dropped")
             return None
-        return RawSample(str(sample.key_expr), payload.to_bytes())
+        return fixed_key or str(sample.key_expr), payload
 
     def decode(self, sample: RawSample, decoder: msgspec.msgpack.Decoder | None) -> Any:
         """Count the sample as received and decode it (None: count only); a malformed
         one is counted and logged, and gives None."""
+        return self._decode(sample.key, sample.payload, decoder)
+
+    def _decode(self, key: str, payload: bytes, decoder: msgspec.msgpack.Decoder | None) -> Any:
         with self._lock:
-            self.received[sample.key] += 1
+            self.received.add(key)
         if decoder is None:
             return None
         try:
-            message = decoder.decode(sample.payload)  # checked whole: see Message
+            message = decoder.decode(payload)  # checked whole: see Message
         except (msgspec.DecodeError, msgspec.ValidationError) as exc:
-            self.count_malformed(sample.key, exc)
+            self.count_malformed(key, exc)
             return None
         if (problem := message.stream_problem()) is not None:
-            self.count_malformed(sample.key, problem)
+            self.count_malformed(key, problem)
             return None
         return message
 
     def count_malformed(self, what: str, exc: Exception | str) -> None:
         """One more bad input of kind `what` (a key, or a key and the reason)."""
         with self._lock:
-            self.malformed[what] += 1
-            count = self.malformed[what]
+            count = self.malformed.add(what)
         # Log the first few and then sparsely: a flood of garbage must not flood the log.
         if count <= 5 or count % 1000 == 0:
             log.warning("skipped malformed message #%d on %s: %s", count, what, exc)
