@@ -208,6 +208,35 @@ def test_odometry_answers_each_batch_with_its_rows_and_resets_from_a_stamp_on(bu
     assert (out.x[-1], out.y[-1]) == pytest.approx((1.0 + 0.05 * 0.8775825619, 2.0 + 0.05 * 0.4794255386))
 
 
+def test_a_reset_from_a_stamp_whose_later_rows_came_first_gives_the_pose_it_would_have_given_first():
+    """A mission resets the odometry from the tick it holds the sim at; on a busy machine
+    the sim can step on before the hold takes, and rows after that stamp reach the
+    odometry before the reset does. They are integrated again from the reset's pose, so
+    the pose is the same to the bit (a lockstep lap's start was a tick's motion short)."""
+    wheels = [(0.0, 0.0), (1.0, 1.5), (1.3, 2.0), (2.0, 2.2), (2.5, 3.1)]
+    poses = []
+    for reset_first in (True, False):
+        bus = FakeBus()
+        node = OdometryService(bus, KEYS, threading.Event(), RobotParams())
+        bus.put(KEYS.state, state([0, 1], wheels=wheels[:2]))
+        node.handle_pending()
+        reset = ResetRequest(x=1.0, y=2.0, theta=0.5, after_stamp_ns=stamp(1))
+        if reset_first:
+            bus.query(KEYS.odom_reset, reset)
+            node.handle_pending()
+        bus.put(KEYS.state, state([2, 3], wheels=wheels[2:4]))
+        node.handle_pending()
+        if not reset_first:
+            bus.query(KEYS.odom_reset, reset)
+            node.handle_pending()
+        bus.put(KEYS.state, state([4], wheels=wheels[4:]))
+        node.handle_pending()
+        last = bus.last(KEYS.odom_batch)
+        poses.append((last.stamp_ns[-1], last.x[-1], last.y[-1], last.theta[-1], last.distance[-1]))
+    assert poses[0] == poses[1]
+    assert poses[0][1:3] != (1.0, 2.0)  # it moved from the reset's pose
+
+
 def test_odometry_publishes_its_propagated_covariance_and_keeps_it_across_a_restart(bus, tmp_path):
     params = RobotParams(k_left=1e-6, k_right=1e-6)
     checkpoint = tmp_path / "odometry.checkpoint"

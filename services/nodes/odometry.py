@@ -32,6 +32,7 @@ import math
 import os
 import threading
 import time
+from collections import deque
 from pathlib import Path
 
 import msgspec
@@ -62,6 +63,9 @@ JOINTS = ("left_wheel_joint", "right_wheel_joint")
 CHECKPOINT_PERIOD_S = 0.05  # wall s between checkpoint writes, at most
 STILL_M = 1e-3  # m and rad: a robot that moved less since its run's first tick has not moved
 START_RETRY_S = 2.0  # wall s between looks for a state to resume from, while there is none
+# Encoder rows kept to integrate again after a reset from an earlier stamp (see `_reset`):
+# 10 s of sim time at 60 Hz, far more than a reset's request is ever late.
+RECENT_ENCODER_ROWS = 600
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -124,6 +128,7 @@ class OdometryService(Node):
         self.latest: Odometry | None = None
         self.last_stamp_ns = -1  # the newest row integrated (or skipped by a reset)
         self.last_tick: int | None = None
+        self.recent_encoders: deque[tuple[int, float, float]] = deque(maxlen=RECENT_ENCODER_ROWS)
         self.epoch: int | None = None  # the sim run of the rows so far
         self.checkpoint_path = checkpoint_path
         self.checkpoint_due = 0.0  # wall time (time.monotonic()) of the next checkpoint write
@@ -254,6 +259,7 @@ class OdometryService(Node):
                 self.bus.count_missed("state rows (integrated as one arc)", tick - self.last_tick - 1)
             self.last_stamp_ns, self.last_tick = stamp, tick
             o.update(stamp, left, right)
+            self.recent_encoders.append((stamp, left, right))
             for column, value in ((out.stamp_ns, stamp), (out.x, o.x), (out.y, o.y), (out.theta, o.heading),
                                   (out.v, o.v), (out.omega, o.omega), (out.distance, o.distance)):
                 column.append(value)
@@ -271,6 +277,7 @@ class OdometryService(Node):
                              epoch, self.epoch)
             self.odometry.rebaseline()
             self.last_stamp_ns, self.last_tick = -1, None
+            self.recent_encoders.clear()
         self.epoch = epoch
 
     def _state(self) -> OdometryState:
@@ -318,6 +325,15 @@ class OdometryService(Node):
         if request.after_stamp_ns is not None:
             # From this stamp on, whatever is still on its way from before: deterministic.
             self.last_stamp_ns = max(self.last_stamp_ns, request.after_stamp_ns)
+            # Rows after the stamp that came before the reset (the sim stepped on before a
+            # mission's hold took, on a busy machine: measured 1 lockstep run in ~10 under
+            # load, its pose then a tick's motion short) are integrated again from the
+            # reset's pose, as if it had come first: the pose does not depend on that timing.
+            again = [row for row in self.recent_encoders if row[0] > request.after_stamp_ns]
+            for stamp, left, right in again:
+                self.odometry.update(stamp, left, right)
+            if again:
+                self.log.info("%d row(s) after the reset's stamp had come first: integrated again from it", len(again))
         if not self.started:
             self.started, self.waiting_for_reset = True, False
             self.last_tick = None  # rows from here on, with no gap to fetch before them
