@@ -4,7 +4,7 @@ The SDK writes the file on a thread of its own and cannot tell us of a full disk
 drops the rest and leaves a file cut mid-message, which `rerun rrd verify` refuses). So the
 recorder watches the room left (`DiskGuard`) and closes the file while its footer fits;
 when someone else filled the disk first and a write failed, `repair_in_place` rewrites the
-file as Rerun's own `rerun rrd merge` reads it: every whole message, and a footer.
+file with what Rerun's own `rerun rrd` reads of it: every whole message, and a footer.
 """
 
 from __future__ import annotations
@@ -63,19 +63,31 @@ def verifies(path: Path) -> bool:
 
 
 def repair_in_place(path: Path, recording_id: str) -> int | None:
-    """Rewrite a cut .rrd with what `rerun rrd merge` reads of it (never more bytes than
-    it holds, so it fits where it is); its new size, or None if nothing of it was whole
-    (the disk was full before its first message): then it is left an empty recording of
-    `recording_id` that verifies."""
-    merged = subprocess.run([sys.executable, "-m", "rerun", "rrd", "merge", str(path)], capture_output=True,
-                            timeout=REPAIR_TIMEOUT_S, stdin=subprocess.DEVNULL)
-    if merged.returncode != 0 or not merged.stdout or len(merged.stdout) > path.stat().st_size:
+    """Rewrite a cut .rrd with what Rerun reads of it, in no more bytes than it holds (so
+    it fits where it is); its new size, or None if nothing of it was whole (the disk was
+    full before its first message) or no rewrite fits: then it is left an empty recording
+    of `recording_id` that verifies."""
+    readable = _readable_copy(path, path.stat().st_size)
+    if readable is None:
         path.write_bytes(b"")  # the room it held, for the empty recording's header and footer
         empty = rr.RecordingStream("wheelmesh", recording_id=recording_id)
         empty.set_sinks(rr.FileSink(str(path)))
         empty.disconnect()
         return None
     with path.open("r+b") as stream:  # over its own blocks: no new room needed
-        stream.write(merged.stdout)
+        stream.write(readable)
         stream.truncate()
-    return len(merged.stdout)
+    return len(readable)
+
+
+def _readable_copy(path: Path, room: int) -> bytes | None:
+    """Every whole message of a cut .rrd, with a footer, in at most `room` bytes: compacted
+    first (`rerun rrd optimize` joins the recorder's many small chunks: 141 kB out of a
+    393 kB cut file, measured), else as they are (`rerun rrd merge`: a chunk per message,
+    which measured larger than the cut file it came from: 405 kB out of 393)."""
+    for command in ("optimize", "merge"):
+        copy = subprocess.run([sys.executable, "-m", "rerun", "rrd", command, str(path)], capture_output=True,
+                              timeout=REPAIR_TIMEOUT_S, stdin=subprocess.DEVNULL)
+        if copy.returncode == 0 and copy.stdout and len(copy.stdout) <= room:
+            return copy.stdout
+    return None
