@@ -73,28 +73,27 @@ def _per_tick_travel(run: list[Sample], separation: float) -> tuple[np.ndarray, 
     return np.vstack([zero, np.cumsum(ticks, axis=0)]), np.vstack([zero, np.cumsum(np.abs(ticks), axis=0)])
 
 
-def _windows(runs: list[list[Sample]], radii: tuple[float, float], separation: float, lengths: tuple[int, ...],
-             rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(true travel, distance rolled, measured minus true) per window and wheel: arrays of
-    shape (n, 2). Each window is its nominal length plus up to JITTER_SAMPLES at random: at
-    a steady speed the encoders' rounding at a window's two ends would otherwise repeat
-    with the length (its variance a function of the length: a false slope)."""
+def _windows(run: list[Sample], true_travel: np.ndarray, distance: np.ndarray, radii: tuple[float, float],
+             lengths: tuple[int, ...], rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(true travel, distance rolled, measured minus true) per window of `run` and wheel:
+    arrays of shape (n, 2), from the run's `_per_tick_travel`. Each window is its nominal
+    length plus up to JITTER_SAMPLES at random: at a steady speed the encoders' rounding at
+    a window's two ends would otherwise repeat with the length (its variance a function of
+    the length: a false slope)."""
     travel, rolled, error = [], [], []
-    for run in runs:
-        true_travel, distance = _per_tick_travel(run, separation)
-        for n in lengths:
-            start = 0
-            while True:
-                end = start + n + int(rng.integers(0, JITTER_SAMPLES + 1))
-                if end >= len(run):
-                    break
-                before, after = run[start], run[end]
-                moved = true_travel[end] - true_travel[start]
-                measured = (radii[0] * (after[0] - before[0]), radii[1] * (after[1] - before[1]))
-                travel.append(moved)
-                rolled.append(distance[end] - distance[start])
-                error.append((measured[0] - moved[0], measured[1] - moved[1]))
-                start = end
+    for n in lengths:
+        start = 0
+        while True:
+            end = start + n + int(rng.integers(0, JITTER_SAMPLES + 1))
+            if end >= len(run):
+                break
+            before, after = run[start], run[end]
+            moved = true_travel[end] - true_travel[start]
+            measured = (radii[0] * (after[0] - before[0]), radii[1] * (after[1] - before[1]))
+            travel.append(moved)
+            rolled.append(distance[end] - distance[start])
+            error.append((measured[0] - moved[0], measured[1] - moved[1]))
+            start = end
     shape = (-1, 2)
     return (np.asarray(travel, dtype=float).reshape(shape), np.asarray(rolled, dtype=float).reshape(shape),
             np.asarray(error, dtype=float).reshape(shape))
@@ -126,7 +125,9 @@ def fit_wheel_noise(runs: list[list[Sample]], radius_left: float, radius_right: 
         raise ValueError("the wheel noise needs at least two runs of two samples or more")
     radii = (radius_left, radius_right)
     rng = np.random.default_rng(seed)
-    per_run = [_windows([run], radii, separation, lengths, rng) for run in runs]
+    travels = [_per_tick_travel(run, separation) for run in runs]
+    per_run = [_windows(run, true_travel, distance, radii, lengths, rng)
+               for run, (true_travel, distance) in zip(runs, travels, strict=True)]
 
     def fit(indices) -> list[tuple[float, float]]:
         travel, rolled, error = (np.concatenate([per_run[i][part] for i in indices]) for part in range(3))
@@ -136,7 +137,7 @@ def fit_wheel_noise(runs: list[list[Sample]], radius_left: float, radius_right: 
     resampled = np.array([[slope for slope, _ in fit(rng.integers(0, len(runs), len(runs)))]
                           for _ in range(BOOTSTRAP_RESAMPLES)])
     windows = sum(len(travel) for travel, _, _ in per_run)
-    distance = float(sum(_per_tick_travel(run, separation)[1][-1, 0] for run in runs))
+    distance = float(sum(rolled[-1, 0] for _travel, rolled in travels))
     return WheelNoiseFit(k_left=max(k_left, 0.0), k_right=max(k_right, 0.0),
                          stderr_left=float(np.std(resampled[:, 0])), stderr_right=float(np.std(resampled[:, 1])),
                          rounding_left=q_left, rounding_right=q_right, windows=windows, distance=distance)
