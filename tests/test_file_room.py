@@ -8,9 +8,12 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 import rerun as rr
 
 from services.nodes.recorder.file_room import repair_in_place, verifies
+
+pytestmark = pytest.mark.integration  # the rerun CLI in processes of its own, ~2 s each
 
 ROWS_PER_CHUNK = 30  # as the recorder sends its columns: many small chunks
 
