@@ -24,6 +24,7 @@ from shared.contract.messages import (
     Goal,
     GoalsReply,
     GoalsRequest,
+    HistoryRequest,
     Horizon,
     Marker,
     MarkRequest,
@@ -237,6 +238,28 @@ def test_a_reset_from_a_stamp_whose_later_rows_came_first_gives_the_pose_it_woul
     assert poses[0][1:3] != (1.0, 2.0)  # it moved from the reset's pose
 
 
+def test_odometry_answers_woken_rows_at_once_on_their_key_and_all_rows_at_batch_rate(bus):
+    node = OdometryService(bus, KEYS, threading.Event(), RobotParams())
+    wheels = [(0.1 * t, 0.12 * t) for t in range(8)]
+    bus.put(KEYS.lockstep_state, state([0, 1, 2], wheels=wheels[:3]))
+    node.handle_pending()
+    bus.put(KEYS.lockstep_state, state([3, 4], wheels=wheels[3:5]))
+    node.handle_pending()
+    assert [b.stamp_ns for b in bus.published[KEYS.lockstep_odom]] == [[stamp(0), stamp(1), stamp(2)],
+                                                                       [stamp(3), stamp(4)]]
+    assert KEYS.odom_batch not in bus.published and KEYS.odom not in bus.published
+    bus.put(KEYS.state, state(list(range(8)), wheels=wheels))  # the batch that carries them, and three more
+    node.handle_pending()
+    (batch,) = bus.published[KEYS.odom_batch]
+    assert batch.stamp_ns == [stamp(t) for t in range(8)]
+    assert batch.x[:5] == [x for b in bus.published[KEYS.lockstep_odom] for x in b.x]
+    assert bus.last(KEYS.odom).stamp_ns == stamp(7) and batch.resume.last_tick == 7
+    history = bus.query(KEYS.odom_history, HistoryRequest(after_stamp_ns=-1))
+    node.handle_pending()
+    node.reads.answer_pending()
+    assert history.answer(OdometryBatch).stamp_ns == batch.stamp_ns  # each row once
+
+
 def test_odometry_publishes_its_propagated_covariance_and_keeps_it_across_a_restart(bus, tmp_path):
     params = RobotParams(k_left=1e-6, k_right=1e-6)
     checkpoint = tmp_path / "odometry.checkpoint"
@@ -345,6 +368,40 @@ def test_the_sim_steps_to_the_smallest_promise_and_never_past_it(bus, sim):
     bus.set_token(KEYS.lockstep_participant("driver"), False)
     run_to_the_promise(sim)
     assert sim.tick == 100
+
+
+def test_a_closed_loops_rows_go_at_once_to_its_own_key_and_to_everyone_at_batch_rate(bus, sim):
+    """A participant that asks to be woken (`wake_ns`) gets the rows on `@lockstep/state`
+    when the sim reaches the stamp and before the sim waits on it alone; `state` (every
+    consumer's) carries them all at batch rate, or before a wait on anyone else."""
+    bus.set_token(KEYS.lockstep_participant("controller"), True)
+    bus.put(KEYS.lockstep_horizon("controller"), Horizon(until_ns=stamp(12), wake_ns=stamp(6)))
+    run_to_the_promise_and_wait(sim)
+    assert sim.tick == 12
+    woken = bus.published[KEYS.lockstep_state]
+    assert [b.tick for b in woken] == [list(range(1, 7)), list(range(7, 13))]
+    assert [b.tick for b in bus.published[KEYS.state]] == [[0]]  # the newcomer's tick only
+    bus.put(KEYS.lockstep_horizon("controller"), Horizon(until_ns=stamp(40), wake_ns=stamp(18)))
+    run_to_the_promise_and_wait(sim)
+    assert [b.tick for b in bus.published[KEYS.state]][1:] == [list(range(1, 31))]  # a full batch
+    assert [b.tick for b in bus.published[KEYS.lockstep_state]][2:] == [list(range(13, 19)), list(range(31, 41))]
+    bus.set_token(KEYS.lockstep_participant("driver"), True)  # no wake: it follows `state`
+    bus.put(KEYS.lockstep_horizon("controller"), Horizon(until_ns=stamp(50), wake_ns=stamp(45)))
+    bus.put(KEYS.lockstep_horizon("driver"), Horizon(until_ns=stamp(44)))
+    run_to_the_promise_and_wait(sim)
+    assert sim.tick == 44 and bus.published[KEYS.state][-1].tick[-1] == 44
+
+
+def run_to_the_promise_and_wait(sim: Simulator) -> None:
+    """`run_to_the_promise`, then what goes out as the sim starts to wait."""
+    for _ in range(1000):
+        sim.handle_pending()
+        late = sim.barrier.waiting_for(sim.stamp_ns)
+        if late:
+            sim.before_waiting(late)
+            return
+        sim.advance()
+    raise AssertionError("the promise was never reached")
 
 
 def test_the_sim_applies_the_promised_rates_by_stamp(bus, sim):

@@ -67,7 +67,8 @@ def test_a_killed_odometry_resumes_to_the_last_bit(tmp_path, uninterrupted):
 def test_an_odometry_started_again_by_hand_resumes_from_the_mesh_to_the_last_bit(mesh: LocalMesh, uninterrupted):
     """No `up`, no --checkpoint, no volume: the controller and the markers keep the newest
     odometry state (`odom/resume`); the odometry started again the same way takes it up
-    and catches up from sim/history, bit for bit."""
+    and goes on from the rows after it (from the sim's next batch, or sim/history), bit
+    for bit."""
     mesh.start_sim()
     mesh.start("odometry")
     mesh.start("controller", "--mode", "closed-loop")
@@ -93,7 +94,7 @@ def test_an_odometry_started_again_by_hand_resumes_from_the_mesh_to_the_last_bit
     reference = uninterrupted["closed-loop"]
     for frame in ("true", "odom"):
         assert summary["final"][frame] == reference["final"][frame]
-    assert "resumed from the state the mesh keeps (odom/resume)" in again.output and "caught up on" in again.output
+    assert "resumed from the state the mesh keeps (odom/resume)" in again.output
 
 
 def test_a_closed_loop_without_its_odometry_holds_the_world_and_the_mission_names_it(mesh: LocalMesh):

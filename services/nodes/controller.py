@@ -112,6 +112,7 @@ class ControllerService(Node):
         self.timebase: Timebase | None = None  # from sim/info, with the first batch
         self.epoch: int | None = None  # the sim run we follow (StateBatch.epoch)
         self.sim_tick = -1  # the newest tick the sim has published
+        self.state_tick = -1  # the newest tick of a `state` batch (a batch not newer: the sim published it again)
         self.sim_stamp_ns = -1
         self.next_tick: int | None = None  # the first tick not promised yet
         self.odom: StampedHistory[Odometry] = StampedHistory(RECENT_ODOM)
@@ -130,9 +131,14 @@ class ControllerService(Node):
         self.aborted = ""  # why the last goals were dropped
         self.mark_retries: list[tuple[float, MarkRequest, float]] = []  # (due, request, first attempt), wall s
         self.on(Answer, self._on_mark_answer)
-        self.subscribe(keys.state, StateBatch, self._on_state)
+        # A closed loop asks to be woken at the stamps it plans from (`wake_ns`): the sim
+        # and the odometry then send those rows at once on keys of their own, and their
+        # `state` and `odom/batch` come at batch rate.
+        self.subscribe_keyed(keys.state, StateBatch, self._on_state)
+        self.subscribe_keyed(keys.lockstep_state, StateBatch, self._on_state)
         self.odometry_state = OdometryStateKeeper()
         self.subscribe(keys.odom_batch, OdometryBatch, self._on_odometry)
+        self.subscribe(keys.lockstep_odom, OdometryBatch, self._on_odometry)
         self.serve(keys.controller_goals, GoalsRequest, self._on_goals)
         self.serve_read(keys.odom_resume, None, self.odometry_state.answer)
         self.serve_stats()
@@ -142,7 +148,19 @@ class ControllerService(Node):
 
     # -- what the sim and the odometry say ---------------------------------------------------
 
-    def _on_state(self, batch: StateBatch) -> None:
+    def _on_state(self, key: str, batch: StateBatch) -> None:
+        if key == self.keys.lockstep_state:  # rows we asked to be woken for: never a repeat
+            self._follow_state(batch, repeated=False)
+            return
+        if batch.epoch != self.epoch:
+            self.state_tick = -1
+        repeated = batch.tick[-1] <= self.state_tick
+        self.state_tick = max(self.state_tick, batch.tick[-1])
+        self._follow_state(batch, repeated=repeated)
+
+    def _follow_state(self, batch: StateBatch, *, repeated: bool) -> None:
+        """Where the sim is, from a `state` or an `@lockstep/state` batch; `repeated`: the
+        sim published a tick of `state` again (it waits on us: our promise goes out again)."""
         if batch.epoch != self.epoch:
             self._follow_new_sim(batch.epoch)
         elif self.sim_tick >= 0 and batch.tick[0] > self.sim_tick + MAX_TICK_JUMP:
@@ -153,7 +171,8 @@ class ControllerService(Node):
             info = self.bus.request(self.keys.sim_info, None, SimInfo, timeout=5.0)
             self.timebase = Timebase(info.physics_hz, info.control_hz)
         if batch.tick[-1] <= self.sim_tick:
-            self.lockstep.answer_repeat()  # the sim publishes a tick again while it waits on it
+            if repeated:
+                self.lockstep.answer_repeat()  # the sim publishes a tick again while it waits on it
             return
         self.sim_tick, self.sim_stamp_ns = batch.tick[-1], batch.stamp_ns[-1]
         self.contacts = batch.contacts[-1]

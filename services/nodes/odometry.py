@@ -3,7 +3,9 @@
 Integrates each row of the sim's `state` batches on the exact arc
 (shared/core/kinematics.py) with the believed geometry (nominal, or `--params
 calibration.toml`) and answers each batch with one `odom/batch` of the same rows, the
-newest also on `odom` and `tf/odom/base_link`. It needs nothing from the sim's future, so
+newest also on `odom` and `tf/odom/base_link`. Rows a closed loop asked to be woken for
+(`@lockstep/state`) are answered at once on `@lockstep/odom`, and again in the next
+`odom/batch`. It needs nothing from the sim's future, so
 it is no lockstep participant: a passive consumer (congestion control BLOCK gives the
 back-pressure). Queryables: `odom/reset` (to zero or a given pose, from a given stamp on)
 and `odom/pose` (the latest).
@@ -55,7 +57,7 @@ from shared.contract.params import ParamsError, RobotParams, load_params
 from shared.core.covariance import pose_covariance_6x6, twist_covariance_6x6
 from shared.core.kinematics import ArcOdometry, ArcState
 from shared.mesh.batch_history import BatchHistory, fetch_history
-from shared.mesh.bus import BadRequest, Bus, RequestError
+from shared.mesh.bus import BadRequest, Bus, RequestError, encode
 from shared.mesh.node import ConfigError, Node, ServiceContext, add_service_arguments
 from shared.mesh.odometry_resume import newest_state
 
@@ -142,7 +144,11 @@ class OdometryService(Node):
         self.odom_pub = bus.publisher(keys.odom)
         self.batch_pub = bus.publisher(keys.odom_batch)
         self.tf_pub = bus.publisher(keys.tf_odom_base_link)
-        self.subscribe(keys.state, StateBatch, self._on_state)
+        self.woken_pub = bus.publisher(keys.lockstep_odom)
+        # Rows sent at once on `@lockstep/odom`, not yet in an `odom/batch` (see `_on_woken_state`).
+        self.unbatched: list[OdometryBatch] = []
+        self.subscribe_keyed(keys.state, StateBatch, self._route_state)
+        self.subscribe_keyed(keys.lockstep_state, StateBatch, self._route_state)
         self.serve(keys.odom_reset, ResetRequest, self._reset)
         self.serve_read(keys.odom_pose, None, self._pose)
         self.serve_read(keys.odom_history, HistoryRequest, self.history.answer, rows=lambda batch: len(batch.stamp_ns))
@@ -210,26 +216,55 @@ class OdometryService(Node):
         self.log.info("joined a run under way whose robot has not moved since its first tick: from the initial pose")
         return True
 
+    def _route_state(self, key: str, batch: StateBatch) -> None:
+        (self._on_woken_state if key == self.keys.lockstep_state else self._on_state)(batch)
+
     def _on_state(self, batch: StateBatch) -> None:
+        """A `state` batch: its new rows, with those sent at once before, as one `odom/batch`,
+        the newest also on `odom` and `tf/odom/base_link`."""
+        outs = self._new_rows(batch)
+        if outs is None or not (outs or self.unbatched):
+            return  # refused, or rows we have (published again, or from before a reset's stamp)
+        if self.unbatched:
+            for out in outs:
+                self.history.add(out, encode(out))
+            self.batch_pub.put(_joined([*self.unbatched, *outs], self._state()))
+            self.unbatched.clear()
+        else:
+            for out in outs:  # each as published, kept for odom/history
+                self.history.add(out, self.batch_pub.put(out))
+        self._publish_latest(self.last_stamp_ns)
+        if time.monotonic() >= self.checkpoint_due:
+            self._write_checkpoint()
+
+    def _on_woken_state(self, batch: StateBatch) -> None:
+        """An `@lockstep/state` batch (rows a closed loop asked to be woken for): its new
+        rows at once on `@lockstep/odom`, and in the next `odom/batch` (at batch rate)."""
+        outs = self._new_rows(batch)
+        for out in outs or []:
+            self.history.add(out, self.woken_pub.put(out))
+            self.unbatched.append(out)
+
+    def _new_rows(self, batch: StateBatch) -> list[OdometryBatch] | None:
+        """The odometry of the rows of `batch` not integrated yet, after those missing
+        before them (fetched); None for a batch refused or while there is no start."""
         if batch.joints[:2] != list(JOINTS):
             self.bus.count_malformed("state (wheel joints)", f"joints {batch.joints}, expected {JOINTS}")
-            return
+            return None
         if not self.started and not self._start(batch):
-            return
+            return None
         if batch.epoch != self.epoch:
             self._new_epoch(batch.epoch)
         fresh = [i for i, stamp in enumerate(batch.stamp_ns) if stamp > self.last_stamp_ns]
         if not fresh:
-            return  # rows we have (published again), or from before a reset's stamp
+            return []  # rows we have (published again), or from before a reset's stamp
+        outs = []
         if self.last_tick is not None and batch.tick[fresh[0]] > self.last_tick + 1:
-            self._catch_up(batch.stamp_ns[fresh[0]])
+            outs += self._catch_up(batch.stamp_ns[fresh[0]])
         out = self._integrate(batch)
-        if out is not None:
-            self._publish_latest(out.stamp_ns[-1])
-            if time.monotonic() >= self.checkpoint_due:
-                self._write_checkpoint()
+        return outs + [out] if out is not None else outs
 
-    def _catch_up(self, before_stamp_ns: int) -> None:
+    def _catch_up(self, before_stamp_ns: int) -> list[OdometryBatch]:
         """Rows are missing before this batch (we were restarted, or a link was down): ask
         the sim for them; what it no longer has is integrated as one arc, and counted."""
         try:
@@ -237,14 +272,14 @@ class OdometryService(Node):
         except RequestError as exc:
             self.log.warning("could not fetch the missing rows: %s", exc)
             missed = []
-        for batch in missed:
-            self._integrate(batch)
+        outs = [out for batch in missed if (out := self._integrate(batch)) is not None]
         self.log.info("caught up on %d row(s) before sim time %.3f s", sum(len(b.stamp_ns) for b in missed),
                       before_stamp_ns * 1e-9)
+        return outs
 
     def _integrate(self, batch: StateBatch) -> OdometryBatch | None:
-        """Every row of `batch` newer than the newest integrated, published as one
-        `odom/batch` (and kept for `odom/history`); None if no row was new."""
+        """Every row of `batch` newer than the newest integrated, as one batch of rows
+        (with the state after its last); None if no row was new."""
         out = OdometryBatch(stamp_ns=[], x=[], y=[], theta=[], v=[], omega=[], distance=[])
         o = self.odometry
         for i, stamp in enumerate(batch.stamp_ns):
@@ -268,7 +303,6 @@ class OdometryService(Node):
         if not out.stamp_ns:
             return None
         out.resume = self._state()
-        self.history.add(out, self.batch_pub.put(out))
         return out
 
     def _new_epoch(self, epoch: int) -> None:
@@ -339,6 +373,9 @@ class OdometryService(Node):
             self.last_tick = None  # rows from here on, with no gap to fetch before them
         self.log.info("odometry reset to (%.3f, %.3f, %.3f)%s", request.x, request.y, request.theta,
                       "" if request.after_stamp_ns is None else f" after {request.after_stamp_ns * 1e-9:.3f} s")
+        if self.unbatched:  # what went out at once before the reset, in an odom/batch before its state
+            self.batch_pub.put(_joined(self.unbatched, self.unbatched[-1].resume))
+            self.unbatched.clear()
         self._publish_latest(max(self.last_stamp_ns, 0))
         if self.epoch is not None:  # the reset's state, for whoever keeps it (no rows: not in the history)
             self.batch_pub.put(OdometryBatch(stamp_ns=[], x=[], y=[], theta=[], v=[], omega=[], distance=[],
@@ -352,3 +389,13 @@ class OdometryService(Node):
         if self.latest is None:
             raise BadRequest("no state received yet")
         return self.latest
+
+
+def _joined(batches: list[OdometryBatch], resume: OdometryState) -> OdometryBatch:
+    """Batches of consecutive rows as one, with the state after the last."""
+    return OdometryBatch(
+        stamp_ns=[v for b in batches for v in b.stamp_ns], x=[v for b in batches for v in b.x],
+        y=[v for b in batches for v in b.y], theta=[v for b in batches for v in b.theta],
+        v=[v for b in batches for v in b.v], omega=[v for b in batches for v in b.omega],
+        distance=[v for b in batches for v in b.distance],
+        pose_covariance=[v for b in batches for v in b.pose_covariance], resume=resume)

@@ -23,8 +23,10 @@ LOCKSTEP = (
     "stamped before it; `commands` [{start_ns, left, right}] are the wheel rates (rad/s) of those ticks from each "
     "start on. The sim steps every tick stamped below the smallest live promise and waits only there.",
     "Tick k is at sim time floor(k * steps_per_tick * 1e9 / physics_hz) ns (`sim/info`: physics_hz, control_hz; "
-    "steps_per_tick = physics_hz / control_hz). The sim publishes a batch every `--batch` ticks and always before it "
-    "waits; `wake_ns` in a promise asks for the state as soon as the sim reaches that stamp.",
+    "steps_per_tick = physics_hz / control_hz). The sim publishes a batch every `--batch` ticks and before it "
+    "waits; `wake_ns` in a promise asks for the rows as soon as the sim reaches that stamp: they come at once on "
+    "`@lockstep/state` (subscribe to it too; its rows come again in `state`), their odometry on `@lockstep/odom`, "
+    "and a wait on such participants alone sends only those.",
     "When the sim publishes a tick again (it waited 1 s for you), send your last promise again: one published as a "
     "link came up can have found no subscriber.",
     "`paused: true` holds time still on purpose (the sim waits up to --pause-timeout, 120 s); a promise left "

@@ -167,6 +167,16 @@ class Keys:
         return self._key(f"sim/alive/{epoch}")
 
     @property
+    def lockstep_state(self) -> str:
+        """The rows a closed loop asked to be woken for, at once (before their `state` batch)."""
+        return self._key("@lockstep/state")
+
+    @property
+    def lockstep_odom(self) -> str:
+        """The odometry of `lockstep_state`'s rows, at once (before their `odom/batch`)."""
+        return self._key("@lockstep/odom")
+
+    @property
     def lockstep_horizons(self) -> str:
         return self._key("@lockstep/horizon/*")
 

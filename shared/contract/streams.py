@@ -69,6 +69,12 @@ STREAMS: tuple[Stream, ...] = (
     Stream("controller/status", STREAM, "controller", ControllerStatus, "the controller's state, on change",
            recorded=True),
     Stream("markers/added", STREAM, "markers", Marker, "each marker as it is recorded", recorded=True),
+    Stream("@lockstep/state", BATCH, "sim", StateBatch,
+           "the rows since the last `state` batch, as soon as a participant's wake stamp is reached: for the "
+           "odometry and a closed loop; they come again in the next `state` batch"),
+    Stream("@lockstep/odom", BATCH, "odometry", OdometryBatch,
+           "the odometry of `@lockstep/state`'s rows, at once: for a closed loop; they come again in the next "
+           "`odom/batch`"),
     Stream("@lockstep/horizon/<name>", STREAM, "<name>", Horizon,
            "a participant's promise: nothing more from it before until_ns, with the wheel rates of those ticks"),
     Stream("@lockstep/participants/<name>", TOKEN, "<name>", None, "a participant of the lockstep barrier"),

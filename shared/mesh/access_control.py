@@ -24,8 +24,8 @@ PARTICIPANTS = ("controller", "calibrate", "mission")  # may join the lockstep, 
 # Per role, key suffixes under wheelmesh/<robot>/: what it may put, and what it may answer
 # (declare a queryable on, reply on).
 PUBLISH: dict[str, tuple[str, ...]] = {
-    "sim": ("clock", "joint_states", "ground_truth", "state"),
-    "odometry": ("odom", "odom/batch", "tf/odom/base_link"),
+    "sim": ("clock", "joint_states", "ground_truth", "state", "@lockstep/state"),
+    "odometry": ("odom", "odom/batch", "tf/odom/base_link", "@lockstep/odom"),
     "controller": ("cmd/wheels", "controller/status", "@lockstep/horizon/controller"),
     "calibrate": ("cmd/wheels", "@lockstep/horizon/calibrate"),
     "markers": ("markers/added",),

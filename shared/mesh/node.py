@@ -132,12 +132,20 @@ class Node:
     # -- wiring ------------------------------------------------------------------------------
 
     def subscribe(self, key: str, message_type: type[Message], handler: Callable[[Any], None]) -> None:
-        """`handler(message)` on the node's thread for each well-formed message on `key`."""
+        """`handler(message)` on the node's thread for each well-formed message on `key`.
+        Messages are dispatched by type: two keys of one type with different handlers
+        need `subscribe_keyed` (a second handler would silently take the first's messages)."""
+        if self._handlers.get(message_type, handler) != handler:
+            raise ValueError(f"{message_type.__name__} already has a handler on this node: subscribe_keyed tells "
+                             f"{key} apart")
         self.on(message_type, handler)
         self.bus.subscribe_to(key, message_type, self.inbox)
 
     def subscribe_keyed(self, key: str, message_type: type[Message], handler: Callable[[str, Any], None]) -> None:
         """`handler(key, message)` on the node's thread for each well-formed message on `key`."""
+        if self._keyed_handlers.get(message_type, handler) != handler:
+            raise ValueError(f"{message_type.__name__} already has a keyed handler on this node: give each key's "
+                             "messages to one handler that tells the keys apart")
         self._keyed_handlers[message_type] = handler
         self.bus.subscribe_keyed(key, message_type, self.inbox)
 

@@ -2,9 +2,12 @@
 
 Every control period (whole physics steps) it records the state (wheel encoders, the
 true pose, what touches the robot, the command applied) as one row, and publishes the
-rows as a `state` batch every `--batch` ticks and always before it waits for anything,
-with the newest row also on the per-tick keys `clock`, `joint_states` and
-`ground_truth`. Before each step it applies the wheel rates the commanding participant
+rows as a `state` batch every `--batch` ticks and before it waits for anything, with the
+newest row also on the per-tick keys `clock`, `joint_states` and `ground_truth`. A
+participant that asks to be woken at a stamp (a closed loop's `wake_ns`) gets the rows
+since the last batch at once on `@lockstep/state` when the sim reaches it, and before a
+wait on such participants alone: they need them every control period, the other
+consumers only at batch rate. Before each step it applies the wheel rates the commanding participant
 scheduled for that stamp, else the latest `cmd/wheels`. Pacing:
 - real time times a factor (`--realtime-factor 1`, `5`, ...; 0 = as fast as possible);
 - lockstep (`--lockstep`): the sim steps every tick stamped below the smallest live
@@ -62,7 +65,7 @@ from shared.core.kinematics import wrap_angle
 from shared.core.limits import WheelLimits
 from shared.core.timebase import Timebase
 from shared.mesh.batch_history import BatchHistory
-from shared.mesh.bus import BadRequest, Bus
+from shared.mesh.bus import BadRequest, Bus, encode
 from shared.mesh.node import ConfigError, Node
 from shared.mesh.placement import pin_this_thread_alone
 
@@ -132,8 +135,10 @@ class _Rows:
         c["command_right"].append(applied[1])
         c["contacts"].append(contacts)
 
-    def batch(self, joints: list[str], epoch: int) -> StateBatch:
-        return StateBatch(joints=joints, epoch=epoch, **{name: list(values) for name, values in self.columns.items()})
+    def batch(self, joints: list[str], epoch: int, first: int = 0) -> StateBatch:
+        """The rows from `first` on as one batch."""
+        return StateBatch(joints=joints, epoch=epoch,
+                          **{name: values[first:] for name, values in self.columns.items()})
 
     def clear(self) -> None:
         for values in self.columns.values():
@@ -187,10 +192,12 @@ class SimRobot:
         self.schedule = CommandSchedule()
         self.commanders: set[str] = set()  # participants whose promises carry commands
         self.rows = _Rows()
+        self.woken_sent = 0  # of `rows`, those already sent on `@lockstep/state`
         self.history = BatchHistory(StateBatch)  # the recent batches, for `sim/history`
         self.newest: tuple | None = None  # the newest row, for publishing it again
         self.applied = (0.0, 0.0)  # the wheel rates of the step that ends at the next row
         self.state_pub = bus.publisher(keys.state)
+        self.woken_pub = bus.publisher(keys.lockstep_state)
         self.clock_pub = bus.publisher(keys.clock)
         self.joint_pub = bus.publisher(keys.joint_states)
         self.truth_pub = bus.publisher(keys.ground_truth)
@@ -232,6 +239,9 @@ class Simulator(Node):
         self.barrier = LockstepBarrier()
         self.early: dict[str, Horizon] = {}  # promises that came before their participant's token
         self.wake: dict[str, int] = {}  # participant -> the stamp whose state it wants as soon as it is there
+        # Participants that ask to be woken (a closed loop): they follow `@lockstep/state`,
+        # so a wait on them alone sends the rows there instead of a `state` batch to all.
+        self.woken_followers: set[str] = set()
         self.pausing: set[str] = set()  # participants holding time still on purpose (Horizon.paused)
         self.dropped: set[str] = set()  # participants that left a tick unanswered too long; a promise readmits them
         realism = realism or Realism()
@@ -310,8 +320,11 @@ class Simulator(Node):
         self.tick += 1
         for robot in self.robots:
             self.record(robot)
-        if len(self.robots[0].rows) >= self.pacing.batch_ticks or self._woken():
+        woken = self._woken()  # (a full batch carries a woken stamp's rows too)
+        if len(self.robots[0].rows) >= self.pacing.batch_ticks:
             self.flush()
+        elif woken:
+            self.publish_woken()
 
     def _woken(self) -> bool:
         """Has the sim reached a stamp a participant wants the state of at once?"""
@@ -323,9 +336,10 @@ class Simulator(Node):
     def _wait_for_participants(self) -> None:
         self.handle_pending()
         stamp = self.stamp_ns
-        if not self.barrier.empty and not self.barrier.waiting_for(stamp):
+        late = [] if self.barrier.empty else self.barrier.waiting_for(stamp)
+        if not self.barrier.empty and not late:
             return  # promised: step on without a word
-        self.flush()
+        self.before_waiting(late)
         since = time.monotonic()  # the wait's start, or when its late participants last changed
         repeat_at = since + REPEAT_TICK_AFTER_S
         announced_empty = False
@@ -360,6 +374,15 @@ class Simulator(Node):
                     continue
             self.handle_next(0.05)
 
+    def before_waiting(self, late: list[str]) -> None:
+        """What goes out before the sim waits on `late`: the rows they asked to be woken
+        for, when they all follow `@lockstep/state` (a closed loop: everyone else gets the
+        rows at batch rate); else every pending row as a `state` batch."""
+        if late and set(late) <= self.woken_followers:
+            self.publish_woken()
+        else:
+            self.flush()
+
     def _drop(self, names: list[str], why: str) -> None:
         """Participants that hold time too long leave the barrier (one line); a promise of
         theirs beyond the current tick brings them back."""
@@ -368,6 +391,7 @@ class Simulator(Node):
         for name in names:
             self.barrier.leave(name)
             self.wake.pop(name, None)
+            self.woken_followers.discard(name)
             self.pausing.discard(name)
             self.dropped.add(name)
 
@@ -420,8 +444,10 @@ class Simulator(Node):
         if horizon.commands:
             robot.schedule.add([(c.start_ns, c.left, c.right) for c in horizon.commands], horizon.until_ns)
             robot.commanders.add(name)
-        if horizon.wake_ns is not None and horizon.wake_ns > self.stamp_ns:
-            self.wake[name] = horizon.wake_ns
+        if horizon.wake_ns is not None:
+            self.woken_followers.add(name)
+            if horizon.wake_ns > self.stamp_ns:
+                self.wake[name] = horizon.wake_ns
         if horizon.paused:
             self.pausing.add(name)
         else:
@@ -463,6 +489,7 @@ class Simulator(Node):
             self.early.pop(change.name, None)
             self.log.info("lockstep participant left: %s", change.name)
             self.wake.pop(change.name, None)
+            self.woken_followers.discard(change.name)
             self.pausing.discard(change.name)
             if change.name in robot.commanders:
                 # Its plan goes with it; the command in force runs into the timeout.
@@ -505,9 +532,28 @@ class Simulator(Node):
             if not len(robot.rows):
                 continue
             batch = robot.rows.batch(robot.joint_names, self.epoch)
-            robot.history.add(batch, robot.state_pub.put(batch))
+            payload = robot.state_pub.put(batch)
+            if robot.woken_sent == 0:
+                robot.history.add(batch, payload)
+            elif robot.woken_sent < len(robot.rows):  # the history has the rows sent on `@lockstep/state`
+                rest = robot.rows.batch(robot.joint_names, self.epoch, robot.woken_sent)
+                robot.history.add(rest, encode(rest))
             robot.rows.clear()
+            robot.woken_sent = 0
             self._publish_per_tick(robot)
+
+    def publish_woken(self) -> None:
+        """Each robot's pending rows not sent there yet on `@lockstep/state`, for those that
+        asked to be woken (the odometry and a closed loop); they stay pending for the next
+        `state` batch, so every other consumer gets them at batch rate. In a closed loop
+        this is what goes out every control period: about a third of the deliveries a
+        `state` batch and the per-tick keys to every consumer cost."""
+        for robot in self.robots:
+            if robot.woken_sent < len(robot.rows):
+                batch = robot.rows.batch(robot.joint_names, self.epoch, robot.woken_sent)
+                # In the history at once: an odometry restarted meanwhile fetches them from there.
+                robot.history.add(batch, robot.woken_pub.put(batch))
+                robot.woken_sent = len(robot.rows)
 
     def publish_again(self) -> None:
         """The newest rows once more (for a newcomer, or a lost batch): with the rows still
