@@ -26,11 +26,11 @@ class Topic:
     qos: str  # what a subscriber must ask for, in words (the README's table)
 
 
-CLOCK = Topic("/clock", "rosgraph_msgs/msg/Clock", "reliable, volatile, depth 100 (a best-effort subscriber matches)")
-JOINT_STATES = Topic("/joint_states", "sensor_msgs/msg/JointState", "reliable, volatile, depth 100")
-ODOM = Topic("/odom", "nav_msgs/msg/Odometry", "reliable, volatile, depth 100")
-TF = Topic("/tf", "tf2_msgs/msg/TFMessage", "reliable, volatile, depth 100")
-GROUND_TRUTH = Topic("/ground_truth", "nav_msgs/msg/Odometry", "reliable, volatile, depth 100")
+CLOCK = Topic("/clock", "rosgraph_msgs/msg/Clock", "reliable, volatile, depth 1000 (a best-effort subscriber matches)")
+JOINT_STATES = Topic("/joint_states", "sensor_msgs/msg/JointState", "reliable, volatile, depth 1000")
+ODOM = Topic("/odom", "nav_msgs/msg/Odometry", "reliable, volatile, depth 1000")
+TF = Topic("/tf", "tf2_msgs/msg/TFMessage", "reliable, volatile, depth 1000")
+GROUND_TRUTH = Topic("/ground_truth", "nav_msgs/msg/Odometry", "reliable, volatile, depth 1000")
 MARKERS = Topic("/markers", "visualization_msgs/msg/MarkerArray",
                 "reliable, transient local, depth 1 (every marker so far, again at each new one)")
 LEFT_WHEEL = Topic("left_wheel_cmd_vel", "std_msgs/msg/Float64", "reliable, depth 10; rad/s, held until the next")

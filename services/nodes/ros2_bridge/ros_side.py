@@ -53,6 +53,8 @@ def fill(message, fields: dict):
             setattr(message, name, value)
     return message
 
+PER_TICK_DEPTH = 1000  # samples a per-tick topic's writer keeps (see RosSide)
+
 
 class RosSide:
     def __init__(self, inbox: queue.SimpleQueue, mark_now: Callable[[], None], *, namespace: str = "",
@@ -62,15 +64,17 @@ class RosSide:
         rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node(NODE_NAME, namespace=namespace, context=self.context)
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        # Every tick's topics keep 100 samples (1/3 s at x5) for a subscriber that falls
-        # behind: with 10, a subscriber process descheduled for 33 ms lost ticks.
-        per_tick = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+        # Every tick's topics keep 1000 samples (3.3 s at x5) for a subscriber that falls
+        # behind: a reliable writer drops what its history no longer holds. With 10, a
+        # subscriber process descheduled for 33 ms lost ticks; with 100 (1/3 s), one two
+        # tests at a time on 2 cores lost a /clock.
+        per_tick = QoSProfile(depth=PER_TICK_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         types = {ros.CLOCK: (Clock, per_tick), ros.JOINT_STATES: (JointState, per_tick), ros.ODOM: (Odometry, per_tick),
                  ros.GROUND_TRUTH: (Odometry, per_tick), ros.MARKERS: (MarkerArray, latched)}
         if TFMessage is not None:
-            types[ros.TF] = (TFMessage, QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+            types[ros.TF] = (TFMessage, per_tick)
         else:
             log.warning("tf2_msgs is not installed (it has no wheel): no /tf; odom -> base_link is in /odom")
         self.types = {topic.name: message_type for topic, (message_type, _qos) in types.items()}
