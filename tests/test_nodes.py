@@ -260,6 +260,16 @@ def test_odometry_answers_woken_rows_at_once_on_their_key_and_all_rows_at_batch_
     assert history.answer(OdometryBatch).stamp_ns == batch.stamp_ns  # each row once
 
 
+def test_odometry_batches_its_woken_rows_apart_from_a_new_sim_runs(bus):
+    node = OdometryService(bus, KEYS, threading.Event(), RobotParams())
+    bus.put(KEYS.lockstep_state, state([0, 1, 2], epoch=1))
+    node.handle_pending()
+    bus.put(KEYS.state, state([0, 1], epoch=2))  # the sim restarted: its stamps start again
+    node.handle_pending()
+    assert [b.stamp_ns for b in bus.published[KEYS.odom_batch]] == [[stamp(0), stamp(1), stamp(2)],
+                                                                     [stamp(0), stamp(1)]]
+
+
 def test_odometry_publishes_its_propagated_covariance_and_keeps_it_across_a_restart(bus, tmp_path):
     params = RobotParams(k_left=1e-6, k_right=1e-6)
     checkpoint = tmp_path / "odometry.checkpoint"

@@ -305,10 +305,18 @@ class OdometryService(Node):
         out.resume = self._state()
         return out
 
+    def _batch_the_unbatched(self) -> None:
+        """The rows sent at once and in no `odom/batch` yet, as one (before a reset, or the
+        rows of a new sim run, whose stamps start again at zero)."""
+        if self.unbatched:
+            self.batch_pub.put(_joined(self.unbatched, self.unbatched[-1].resume))
+            self.unbatched.clear()
+
     def _new_epoch(self, epoch: int) -> None:
         if self.epoch is not None:
             self.log.warning("the simulator restarted (epoch %d, was %d): keeping the pose, encoders from zero",
                              epoch, self.epoch)
+            self._batch_the_unbatched()
             self.odometry.rebaseline()
             self.last_stamp_ns, self.last_tick = -1, None
             self.recent_encoders.clear()
@@ -373,9 +381,7 @@ class OdometryService(Node):
             self.last_tick = None  # rows from here on, with no gap to fetch before them
         self.log.info("odometry reset to (%.3f, %.3f, %.3f)%s", request.x, request.y, request.theta,
                       "" if request.after_stamp_ns is None else f" after {request.after_stamp_ns * 1e-9:.3f} s")
-        if self.unbatched:  # what went out at once before the reset, in an odom/batch before its state
-            self.batch_pub.put(_joined(self.unbatched, self.unbatched[-1].resume))
-            self.unbatched.clear()
+        self._batch_the_unbatched()  # what went out at once before the reset, in an odom/batch before its state
         self._publish_latest(max(self.last_stamp_ns, 0))
         if self.epoch is not None:  # the reset's state, for whoever keeps it (no rows: not in the history)
             self.batch_pub.put(OdometryBatch(stamp_ns=[], x=[], y=[], theta=[], v=[], omega=[], distance=[],
