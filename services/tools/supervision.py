@@ -136,6 +136,7 @@ class ServiceProcess:
         return self.proc.returncode
 
 
+SESSION_CLOSE_TIMEOUT_S = 5.0  # wall s the supervisor waits for its own session to close when it stops
 OPTIONAL_SERVICES = ("odometry", "controller", "markers", "record", "recorder")
 
 
@@ -499,13 +500,20 @@ class ServiceMesh:
         with self._lock:
             self.stop_event.set()  # the watchdog ends: these exits are ours
         statuses = {}
-        if self.bus is not None:
-            self.bus.close()
-            self.bus = None
         names = sorted(self.services, key=lambda name: STOP_ORDER.index(self.roles[name][1])
                        if self.roles[name][1] in STOP_ORDER else len(STOP_ORDER))
         for name in names:
             self.services[name].send_signal(signal.SIGINT)
+        # Our own session closes beside them, bounded: a fresh-clone run's `up` did not
+        # signal any service within 30 s of its SIGINT, its session's close the only step
+        # before (the mesh was busy: a recorder catching up on 24,000 rows).
+        if self.bus is not None:
+            closing = threading.Thread(target=self.bus.close, name="close-session", daemon=True)
+            closing.start()
+            closing.join(SESSION_CLOSE_TIMEOUT_S)
+            if closing.is_alive():
+                log.warning("our Zenoh session did not close within %g s: left to the exit", SESSION_CLOSE_TIMEOUT_S)
+            self.bus = None
         for name in names:
             statuses[name] = self.services[name].stop(None)
         bad = {n: s for n, s in statuses.items() if s != 0}
