@@ -52,7 +52,6 @@ SLOWEST_FAST_FACTOR = 5.0  # the slowest real-time factor "as fast as possible" 
 START_UP_S = 120.0
 MARK_REPLY_TIMEOUT_S = 15.0  # wall s: the marker recorder waits up to 10 s for the poses of a stamp
 MARKERS_TIMEOUT_S = 30.0  # wall s the mission waits for the marker of every drive
-ODOMETRY_MISSING_S = 30.0  # wall s a closed loop may hold the world for its odometry before the mission gives up
 START_LABEL, END_LABEL = "mission start", "mission end"
 ORIGIN = StartPose(0.0, 0.0, 0.0, 0)  # the seed's start
 SEED_TABLE3 = {"true": Pose2D(x=-0.44, y=-0.29, theta=-0.31), "odom": Pose2D(x=-3.22, y=0.33, theta=1.43)}
@@ -178,9 +177,6 @@ class BoxesMission:
             s = watch.status
             if s.aborted and s.instance == reply_now.instance:
                 raise RuntimeError(f"the controller aborted the mission: {s.aborted}")
-            if watch.held_for is not None and time.monotonic() - watch.held_for[1] > ODOMETRY_MISSING_S:
-                raise RuntimeError(f"the controller has held the world for {ODOMETRY_MISSING_S:g} s waiting for "
-                                   f"{watch.held_for[0]}: is the odometry running (or waiting for odom/reset)?")
             if time.monotonic() - last_report > 1.0:
                 last_report = time.monotonic()
                 # Goals done before this controller got them, and by it since.

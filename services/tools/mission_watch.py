@@ -17,6 +17,7 @@ from shared.mesh.bus import Bus, take
 from shared.mesh.session import Interrupted
 
 SIM_BACK_TIMEOUT_S = 30.0  # wall s the mission waits for a simulator whose token went (a link down)
+ODOMETRY_MISSING_S = 30.0  # wall s a closed loop may hold the world for its odometry before the mission gives up
 
 
 class ControllerLost(Exception):
@@ -84,10 +85,12 @@ class MissionWatch:
     def wait(self, condition: Callable[[], bool], what: str, timeout: float, *,
              controller_needed: bool = False) -> None:
         deadline = time.monotonic() + timeout
+        self.take(timeout=0)  # what came while the mission did something else, before it is judged
         while not condition():
             if self.bus.stop.is_set():
                 raise Interrupted(f"mission: stopped while waiting for {what}")
             self._check_sim()
+            self._check_hold()
             if controller_needed and self.controller_lost:
                 raise ControllerLost()
             if time.monotonic() > deadline:
@@ -137,6 +140,13 @@ class MissionWatch:
         if event.key != key:
             self.sim_lost = (f"the simulator went away at sim time {stamp_ns * 1e-9:.1f} s and another run of it "
                              "started (its world and time are new): run the mission again")
+
+    def _check_hold(self) -> None:
+        """Any wait, not only the goals': a hold near the lap's end stops the world before
+        the end instant's tick as surely as one mid-lap."""
+        if self.held_for is not None and time.monotonic() - self.held_for[1] > ODOMETRY_MISSING_S:
+            raise RuntimeError(f"the controller has held the world for {ODOMETRY_MISSING_S:g} s waiting for "
+                               f"{self.held_for[0]}: is the odometry running (or waiting for odom/reset)?")
 
     def _check_sim(self) -> None:
         if self.sim_lost is None and self.sim_gone is not None:
