@@ -20,7 +20,7 @@ class WheelLimits:
 
     def apply(self, previous: tuple[float, float], requested: tuple[float, float], dt: float) -> tuple[float, float]:
         """The rates to apply over a step of `dt` s after `previous`, given finite `requested` ones."""
-        return tuple(self._one(before, wanted, dt) for before, wanted in zip(previous, requested, strict=True))
+        return self._one(previous[0], requested[0], dt), self._one(previous[1], requested[1], dt)
 
     def _one(self, before: float, wanted: float, dt: float) -> float:
         if not math.isnan(self.max_rate):

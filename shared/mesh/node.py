@@ -215,9 +215,13 @@ class Node:
         return True
 
     def handle_pending(self) -> None:
-        """Handle every event already in the inbox, without waiting."""
-        while self.handle_next(0.0):
-            pass
+        """Handle every event already in the inbox, without waiting. (The sim's stepping
+        thread calls this every tick: an empty inbox costs no exception.)"""
+        while True:
+            self.reads.answer_pending()
+            if self.inbox.empty():  # this thread alone takes from it: not empty stays so
+                return
+            self.dispatch(self.inbox.get_nowait())
 
     def handle_until(self, deadline: float) -> None:
         """Handle events until the wall clock reaches `deadline` (time.monotonic())."""

@@ -11,6 +11,7 @@ a frictionless sphere, so it carries load but no traction.
 from __future__ import annotations
 
 import ctypes
+import functools
 import math
 import os
 import sys
@@ -139,7 +140,6 @@ class RobotBody:
                  names: dict[int, str]):
         self._p = p
         self.robot = robot
-        self._ground = ground  # the bodies it rolls on
         self._names = names  # the world's, by body id (shared: it grows as robots are added)
         self._mean_radius = (robot.radius_left + robot.radius_right) / 2.0
         with tempfile.TemporaryDirectory() as tmp:
@@ -149,6 +149,7 @@ class RobotBody:
             x, y, theta = start
             self.body = p.loadURDF(str(urdf), basePosition=(x, y, self._mean_radius),
                                    baseOrientation=p.getQuaternionFromEuler((0, 0, theta)))
+        self._not_contacts = frozenset(ground) | {self.body}  # the ground it rolls on, and itself
         joint_index = {p.getJointInfo(self.body, i)[1].decode(): i for i in range(p.getNumJoints(self.body))}
         self.wheels = [joint_index[name] for name in robot.joints]
         # PyBullet reports the base's centre of mass; base_link is offset from it.
@@ -174,8 +175,8 @@ class RobotBody:
 
     def wheel_states(self) -> tuple[list[float], list[float]]:
         """(positions rad, velocities rad/s) of (left, right)."""
-        states = self._p.getJointStates(self.body, self.wheels)
-        return [s[0] for s in states], [s[1] for s in states]
+        left, right = self._p.getJointStates(self.body, self.wheels)
+        return [left[0], right[0]], [left[1], right[1]]
 
     def pose(self) -> tuple[float, float, float, float, float]:
         """(x, y, yaw, forward speed, yaw rate) of base_link in the world."""
@@ -187,8 +188,10 @@ class RobotBody:
 
     def contacts(self) -> list[str]:
         """The names of what touches the robot now (boxes, other robots), the ground aside (sorted)."""
-        touching = {point[2] for point in self._p.getContactPoints(bodyA=self.body)} - self._ground - {self.body}
-        return sorted(self._names.get(body, f"body {body}") for body in touching)
+        touching = {point[2] for point in self._p.getContactPoints(bodyA=self.body)}
+        if touching <= self._not_contacts:  # every tick but those of a collision
+            return []
+        return sorted(self._names.get(body, f"body {body}") for body in touching - self._not_contacts)
 
     def place(self, x: float, y: float, theta: float) -> None:
         """Teleport the robot, at rest; wheel encoder angles keep their values (the world
@@ -211,10 +214,8 @@ class _Bound:
         self._client = client
 
     def __getattr__(self, name: str):
-        function = getattr(pybullet, name)
-
-        def call(*args, **kwargs):
-            return function(*args, physicsClientId=self._client, **kwargs)
-
-        setattr(self, name, call)  # bind once: stepSimulation is on the hot path
+        # Bound once, in C (no Python frame per call): the stepping thread makes a dozen
+        # of these calls every tick.
+        call = functools.partial(getattr(pybullet, name), physicsClientId=self._client)
+        setattr(self, name, call)
         return call

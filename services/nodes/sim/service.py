@@ -111,38 +111,32 @@ class Pacing:
 
 
 class _Rows:
-    """The rows of the next StateBatch, column by column."""
+    """The rows of the next StateBatch: a tuple per tick (one append on the stepping
+    thread), turned into columns when a batch is made."""
+
+    FIELDS = ("stamp_ns", "tick", "left_position", "right_position", "left_velocity", "right_velocity",
+              "x", "y", "theta", "v", "omega", "command_left", "command_right", "contacts")
 
     def __init__(self) -> None:
-        self.columns: dict[str, list] = {name: [] for name in StateBatch.__struct_fields__
-                                         if name not in ("joints", "epoch")}
+        self._rows: list[tuple] = []
 
     def __len__(self) -> int:
-        return len(self.columns["stamp_ns"])
+        return len(self._rows)
 
     def add(self, stamp_ns: int, tick: int, positions: list[float], velocities: list[float],
             pose: tuple[float, float, float, float, float], applied: tuple[float, float], contacts: list[str]) -> None:
-        c = self.columns
-        c["stamp_ns"].append(stamp_ns)
-        c["tick"].append(tick)
-        c["left_position"].append(positions[0])
-        c["right_position"].append(positions[1])
-        c["left_velocity"].append(velocities[0])
-        c["right_velocity"].append(velocities[1])
-        for name, value in zip(("x", "y", "theta", "v", "omega"), pose, strict=True):
-            c[name].append(value)
-        c["command_left"].append(applied[0])
-        c["command_right"].append(applied[1])
-        c["contacts"].append(contacts)
+        x, y, theta, v, omega = pose
+        self._rows.append((stamp_ns, tick, positions[0], positions[1], velocities[0], velocities[1],
+                           x, y, theta, v, omega, applied[0], applied[1], contacts))
 
     def batch(self, joints: list[str], epoch: int, first: int = 0) -> StateBatch:
         """The rows from `first` on as one batch."""
-        return StateBatch(joints=joints, epoch=epoch,
-                          **{name: values[first:] for name, values in self.columns.items()})
+        rows = self._rows[first:]
+        columns = [list(column) for column in zip(*rows, strict=True)] if rows else [[] for _ in self.FIELDS]
+        return StateBatch(joints=joints, epoch=epoch, **dict(zip(self.FIELDS, columns, strict=True)))
 
     def clear(self) -> None:
-        for values in self.columns.values():
-            values.clear()
+        self._rows.clear()
 
 
 class SecondSimulator(RuntimeError):
@@ -236,6 +230,8 @@ class Simulator(Node):
         self.epoch = time.time_ns()  # this run of the sim (see StateBatch.epoch)
         self.tick = 0
         self.steps = 0
+        self.stamp_ns = 0  # sim time after `steps` (kept beside it: read a few times every tick)
+        self.tick_s = self.timebase.steps_per_tick / pacing.physics_hz  # sim s of one tick
         self.barrier = LockstepBarrier()
         self.early: dict[str, Horizon] = {}  # promises that came before their participant's token
         self.wake: dict[str, int] = {}  # participant -> the stamp whose state it wants as soon as it is there
@@ -279,10 +275,6 @@ class Simulator(Node):
 
     # -- time --------------------------------------------------------------------------
 
-    @property
-    def stamp_ns(self) -> int:
-        return self.timebase.stamp_ns(self.steps)
-
     def run(self) -> None:
         p = self.pacing
         self.log.info("running: %g Hz physics, %g Hz control, %s, batches of up to %d ticks; robots %s",
@@ -317,6 +309,7 @@ class Simulator(Node):
         steps = self.timebase.steps_per_tick
         self.physics.step(steps)
         self.steps += steps
+        self.stamp_ns = self.timebase.stamp_ns(self.steps)
         self.tick += 1
         for robot in self.robots:
             self.record(robot)
@@ -336,10 +329,9 @@ class Simulator(Node):
     def _wait_for_participants(self) -> None:
         self.handle_pending()
         stamp = self.stamp_ns
-        late = [] if self.barrier.empty else self.barrier.waiting_for(stamp)
-        if not self.barrier.empty and not late:
+        if not self.barrier.empty and self.barrier.reach() > stamp:
             return  # promised: step on without a word
-        self.before_waiting(late)
+        self.before_waiting([] if self.barrier.empty else self.barrier.waiting_for(stamp))
         since = time.monotonic()  # the wait's start, or when its late participants last changed
         repeat_at = since + REPEAT_TICK_AFTER_S
         announced_empty = False
@@ -510,8 +502,7 @@ class Simulator(Node):
             self.log.warning("no wheel command for %.2f s of sim time: stopping the wheels of %s",
                              self.command_timeout_ns * 1e-9, robot.name)
             robot.command = command = WheelCommand(left=0.0, right=0.0)
-        robot.applied = self.limits.apply(robot.applied, (command.left, command.right),
-                                          self.timebase.steps_per_tick / self.pacing.physics_hz)
+        robot.applied = self.limits.apply(robot.applied, (command.left, command.right), self.tick_s)
         self.physics.robots[robot.index].set_wheel_rates(*robot.imperfections.track(*robot.applied))
 
     # -- outputs -----------------------------------------------------------------------
