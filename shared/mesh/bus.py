@@ -191,7 +191,11 @@ class Bus:
         STOP_POLL_S at every stage."""
         self.session = session
         self.stop = stop or threading.Event()
-        self.received = BoundedCounter()
+        self.received = BoundedCounter()  # what nodes decode on their own threads (`decode`)
+        # Each subscription counts on its own callback thread, the only one that writes its
+        # count: no lock on the path of every sample. `counts()` adds them up.
+        self._fixed_key_counts: list[tuple[str, list[int]]] = []
+        self._wildcard_counts: list[BoundedCounter] = []
         self.malformed = BoundedCounter()
         self.missed = BoundedCounter()  # inputs lost for good, per kind
         self._declared: list[Any] = []
@@ -228,18 +232,30 @@ class Bus:
         message ~4 us in all)."""
         decoder = msgspec.msgpack.Decoder(message_type)
         fixed_key = _fixed_key(key)
-        take_sample, decode = self._take_sample, self._decode
+        take_sample, checked = self._take_sample, self._checked
+        if fixed_key is not None:
+            cell = [0]
+            self._fixed_key_counts.append((fixed_key, cell))
+
+            def count(_key: str) -> None:
+                cell[0] += 1
+        else:
+            counter = BoundedCounter()
+            self._wildcard_counts.append(counter)
+            count = counter.add
 
         if keyed:
             def on_sample(sample: zenoh.Sample) -> None:
-                if (taken := take_sample(sample, fixed_key)) is not None and (
-                        message := decode(*taken, decoder)) is not None:
-                    deliver(taken[0], message)
+                if (taken := take_sample(sample, fixed_key)) is not None:
+                    count(taken[0])
+                    if (message := checked(*taken, decoder)) is not None:
+                        deliver(taken[0], message)
         else:
             def on_sample(sample: zenoh.Sample) -> None:
-                if (taken := take_sample(sample, fixed_key)) is not None and (
-                        message := decode(*taken, decoder)) is not None:
-                    deliver(message)
+                if (taken := take_sample(sample, fixed_key)) is not None:
+                    count(taken[0])
+                    if (message := checked(*taken, decoder)) is not None:
+                        deliver(message)
 
         return self._declare(self.session.declare_subscriber(key, on_sample))
 
@@ -257,8 +273,16 @@ class Bus:
 
     def counts(self) -> tuple[dict[str, int], dict[str, int], dict[str, int]]:
         """Copies of (received, malformed, missed), taken whole (another thread may count meanwhile)."""
+        received = BoundedCounter()
         with self._lock:
-            return dict(self.received), dict(self.malformed), dict(self.missed)
+            decoded_here, malformed, missed = dict(self.received), dict(self.malformed), dict(self.missed)
+        for key, cell in self._fixed_key_counts:
+            received.add(key, cell[0])
+        # (a dict copy is one step under the GIL: the callback threads may count meanwhile)
+        for counts in [decoded_here, *(dict(counter) for counter in self._wildcard_counts)]:
+            for key, count in counts.items():
+                received.add(key, count)
+        return {key: count for key, count in received.items() if count}, malformed, missed
 
     def count_missed(self, what: str, count: int) -> None:
         """`count` more inputs of kind `what` lost for good (counted in stats, logged)."""
@@ -273,9 +297,9 @@ class Bus:
         builds a new object, so each is read once, and none that is not needed (the payload
         was read twice: typed throughput of small messages measured 0.41x that of bare
         zenoh-python with the same decode)."""
-        if sample.kind != _PUT:
-            return None
         payload = sample.payload.to_bytes()  # (Zenoh holds the sample whole already: a copy, then the check)
+        if not payload and sample.kind != _PUT:  # a delete (its payload is empty: no need to ask every sample)
+            return None
         if len(payload) > MAX_PAYLOAD_BYTES:
             self.count_malformed(f"{sample.key_expr} (oversized)",
                                  f"{len(payload)} bytes, at most {MAX_PAYLOAD_BYTES}: dropped")
@@ -290,8 +314,10 @@ class Bus:
     def _decode(self, key: str, payload: bytes, decoder: msgspec.msgpack.Decoder | None) -> Any:
         with self._lock:
             self.received.add(key)
-        if decoder is None:
-            return None
+        return None if decoder is None else self._checked(key, payload, decoder)
+
+    def _checked(self, key: str, payload: bytes, decoder: msgspec.msgpack.Decoder) -> Any:
+        """The message of `payload`, checked whole; None for a malformed one (counted)."""
         try:
             message = decoder.decode(payload)  # checked whole: see Message
         except (msgspec.DecodeError, msgspec.ValidationError) as exc:

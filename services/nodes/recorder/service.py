@@ -214,7 +214,7 @@ class Recorder(Node):
         except Exception as exc:  # noqa: BLE001  (the SDK raises its own: a viewer sink that never connected)
             self.log.warning("not everything reached the viewer: %s", exc)
         self.rec.disconnect()  # closes the file sink: writes the footer
-        self.log.info("received per key: %s", dict(sorted(self.bus.received.items())))
+        self.log.info("received per key: %s", dict(sorted(self.bus.counts()[0].items())))
         if self.bus.malformed:
             self.log.warning("malformed per key: %s", dict(self.bus.malformed))
         self.log.info("recording finalised: %s", self.segment)
