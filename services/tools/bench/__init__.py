@@ -12,7 +12,8 @@ and its printer:
 - `consistency`: NEES of seeded noisy laps (again with calibrate's k, after
   `calibration_noise`);
 - `fleet`: one lap of 1 to 8 robots in one world;
-- `ros2`: the ROS 2 bridge's added latency and losses.
+- `ros2`: the ROS 2 bridge's added latency and losses;
+- `sim_tick`: the sim's own Python per tick beside PyBullet's step, in one process.
 
 Every flag is checked before the first run; `--only SECTION` runs some; each section's
 figures are written to bench.json as it finishes, so a late failure loses nothing. Not
@@ -27,7 +28,17 @@ from pathlib import Path
 
 import msgspec
 
-from services.tools.bench import calibration_noise, consistency, fleet, messaging, odometry, overhead, ros2, secure
+from services.tools.bench import (
+    calibration_noise,
+    consistency,
+    fleet,
+    messaging,
+    odometry,
+    overhead,
+    ros2,
+    secure,
+    sim_tick,
+)
 from services.tools.bench.calibration_noise import CalibrationNoise
 from services.tools.bench.consistency import Consistency
 from services.tools.bench.fleet import FleetRun
@@ -37,12 +48,13 @@ from services.tools.bench.odometry import OdometryAccuracy
 from services.tools.bench.overhead import FailedRun, Growth, OverheadRun
 from services.tools.bench.ros2 import Ros2Bridge
 from services.tools.bench.secure import SecureAgainstPlain
+from services.tools.bench.sim_tick import SimTick
 from shared.contract.course import MAX_ROBOTS
 from shared.core.goal_executor import CLOSED_LOOP, OPEN_LOOP
 from shared.mesh.node import ConfigError
 
 SECTIONS = ("messaging", "overhead", "placement", "odometry", "secure", "calibration_noise", "consistency", "fleet",
-            "ros2")
+            "ros2", "sim_tick")
 
 
 class BenchResults(msgspec.Struct, omit_defaults=True):
@@ -59,6 +71,7 @@ class BenchResults(msgspec.Struct, omit_defaults=True):
     consistency_calibrated: Consistency | None = None
     fleet: list[FleetRun] | None = None
     ros2: Ros2Bridge | None = None
+    sim_tick: SimTick | None = None
 
 
 class Plan(msgspec.Struct, frozen=True):
@@ -195,6 +208,11 @@ def _ros2(plan: Plan, results: BenchResults) -> None:
     ros2.print_ros2(results.ros2)
 
 
+def _sim_tick(plan: Plan, results: BenchResults) -> None:
+    results.sim_tick = sim_tick.measure()
+    sim_tick.print_sim_tick(results.sim_tick)
+
+
 def run(args: argparse.Namespace) -> int:
     plan = plan_from(args)
     results = BenchResults(machine=machine())
@@ -204,7 +222,8 @@ def run(args: argparse.Namespace) -> int:
 
     sections = {"messaging": _messaging, "overhead": _overhead, "placement": _placement, "odometry": _odometry,
                 "secure": _secure, "calibration_noise": _calibration_noise,
-                "consistency": lambda p, r: _consistency(p, r, keep), "fleet": _fleet, "ros2": _ros2}
+                "consistency": lambda p, r: _consistency(p, r, keep), "fleet": _fleet, "ros2": _ros2,
+                "sim_tick": _sim_tick}
     print(f"machine: {results.machine.cpu}, {results.machine.cores} cores", flush=True)
     for name in plan.sections:
         sections[name](plan, results)
