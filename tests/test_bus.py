@@ -9,7 +9,7 @@ import msgspec
 import pytest
 
 from shared.contract.messages import Clock
-from shared.mesh.bus import Bus
+from shared.mesh.bus import BoundedCounter, Bus
 from shared.mesh.session import build_config, free_port, open_session
 
 from conftest import wait_for
@@ -37,3 +37,15 @@ def test_counts_add_up_every_subscription_and_a_delete_is_neither_received_nor_m
     assert received == {"t/clock": 6, "t/other": 2}  # 3 + 3 on two subscriptions; 1 well formed, 1 not
     assert malformed == {"t/other": 1} and missed == {}
     assert [one.get_nowait().stamp_ns for _ in range(3)] == [1, 2, 3]
+
+
+def test_a_flood_of_distinct_keys_is_counted_under_a_bounded_number_of_keys(bus: Bus):
+    inbox = queue.SimpleQueue()
+    bus.subscribe_keyed("flood/*", Clock, inbox)
+    bus.subscribe_keyed("flood/**", Clock, inbox)  # two wildcard subscriptions, counted apart, added up
+    for index in range(300):
+        bus.session.put(f"flood/{index}", msgspec.msgpack.encode(Clock(stamp_ns=index + 1)))
+    wait_for(lambda: inbox.qsize() == 600, timeout=10, what="every sample")
+    received = bus.counts()[0]
+    assert len(received) == BoundedCounter.MAX_COUNTED_KEYS + 1
+    assert sum(received.values()) == 600

@@ -17,7 +17,8 @@ BURN = "import time\nend = time.monotonic() + 120\nwhile time.monotonic() < end:
 
 
 def poses(summary: dict) -> dict:
-    return {moment: summary[moment][frame] for moment in ("initial", "final") for frame in ("true", "odom")}
+    """Both frames of both instants (a dict by moment alone would keep only the last frame)."""
+    return {(moment, frame): summary[moment][frame] for moment in ("initial", "final") for frame in ("true", "odom")}
 
 
 def odometry_values(stream) -> list[tuple[float, float, float]]:
