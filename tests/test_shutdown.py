@@ -4,6 +4,8 @@ own words, and stop the rest."""
 
 from __future__ import annotations
 
+import contextlib
+import os
 import re
 import signal
 import subprocess
@@ -18,6 +20,7 @@ from services.tools.supervision import ServiceProcess
 from shared.contract.messages import Goal, GoalsReply, GoalsRequest
 from shared.mesh.lockstep import LockstepParticipant
 from shared.mesh.session import free_port, wait_for_links_to_settle
+from shared.mesh.supervisor_watch import supervisor_alive
 
 from conftest import REPO, LocalMesh, wait_for
 
@@ -179,3 +182,28 @@ def test_up_reports_a_service_that_dies_under_it_and_stops_the_rest(tmp_path):
         up.stop(signal.SIGINT)
     assert status == 1 and elapsed < 3
     assert "wheelmesh up: error: service odometry exited with status -9" in up.output
+
+
+def test_the_services_of_an_up_killed_with_sigkill_stop_within_seconds(tmp_path):
+    # Its services run in sessions of their own: nothing but their own watch stops them.
+    run_dir = tmp_path / "run"
+    up = ServiceProcess("up", ["up", "--endpoint", f"tcp/127.0.0.1:{free_port()}", "--run-dir", str(run_dir),
+                               "--no-record"], tmp_path / "up.log")
+    services: dict[str, int] = {}
+    try:
+        wait_for(lambda: "running; run directory" in up.output, timeout=60, what="wheelmesh up")
+        services = {name: int(pid) for name, pid in re.findall(r"(\w+) pid (\d+)", up.output)}
+        assert {"sim", "odometry", "controller", "markers"} <= set(services)
+        up.send_signal(signal.SIGKILL)
+        assert up.wait(timeout=10) == -signal.SIGKILL
+        killed = time.monotonic()
+        wait_for(lambda: not any(supervisor_alive(pid) for pid in services.values()), timeout=15,
+                 what="every service of the killed up gone")
+        print(f"the services of a SIGKILLed up stopped within {time.monotonic() - killed:.2f} s")
+    finally:
+        for pid in services.values():  # (on failure: nothing left running behind the test)
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        up.stop(None, timeout=1)
+    for name in services:
+        assert "the supervisor that started this service" in (run_dir / f"{name}.log").read_text(), name

@@ -45,6 +45,7 @@ from shared.mesh.session import (
     build_config,
     open_session,
 )
+from shared.mesh.supervisor_watch import SUPERVISOR_PID_ENV
 
 log = logging.getLogger("wheelmesh.supervision")
 REPO = Path(__file__).resolve().parents[2]
@@ -93,6 +94,7 @@ class ServiceProcess:
         self.proc = subprocess.Popen(
             command, stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             start_new_session=True, cwd=REPO if replacement is None else replacement.cwd,
+            env={**os.environ, SUPERVISOR_PID_ENV: str(os.getpid())},  # it stops if we are killed
         )
 
     @property

@@ -32,6 +32,7 @@ from shared.contract.messages import Message, ServiceStats
 from shared.mesh.bus import Bus, Keyed, QueryEvent, take
 from shared.mesh.read_queries import ReadQueries
 from shared.mesh.session import Interrupted, ZenohConfigError, add_zenoh_arguments, config_from_args, open_session
+from shared.mesh.supervisor_watch import stop_when_the_supervisor_goes
 
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 FIRST_LINK_TIMEOUT_S = 30.0  # a service started before its hub waits this long for it
@@ -75,6 +76,7 @@ class ServiceContext:
     def __enter__(self) -> ServiceContext:
         for signum in (signal.SIGINT, signal.SIGTERM):
             signal.signal(signum, self._on_signal)
+        stop_when_the_supervisor_goes(self.stop)
         self.log.info("opening the Zenoh session")
         self.bus = Bus(open_session(self._config, stop=self.stop), stop=self.stop)
         try:
