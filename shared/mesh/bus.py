@@ -23,7 +23,7 @@ import queue
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
@@ -383,21 +383,42 @@ class Bus:
         timeout: float = 5.0,
     ) -> M:
         """Send one query and return the first reply (RequestError if none, or an error;
-        Interrupted if `stop` is set meanwhile). Never call this in a Zenoh callback.
+        Interrupted if `stop` is set meanwhile). Never call this in a Zenoh callback."""
+        for reply in self._replies(key, request, timeout):
+            if reply.ok is not None:
+                try:
+                    return msgspec.msgpack.decode(reply.ok.payload.to_bytes(), type=reply_type)
+                except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+                    raise RequestError(f"{key}: reply is not a {reply_type.__name__}: {exc}") from exc
+            raise RequestError(f"{key}: {_error_text(reply.err.payload.to_bytes())}")
+        raise RequestError(f"{key}: no reply within {timeout:g} s (is the service running?)")
 
-        The replies come through a queue the calling thread waits on, a little at a time,
-        so that a stop request interrupts the wait (a plain Zenoh reply channel blocks
-        signal handlers until the query's timeout)."""
+    def request_all(self, key: str, request: Message | None, reply_type: type[M], *,
+                    timeout: float = 2.0) -> list[M]:
+        """Every well-formed reply of every queryable on `key` (all of them asked, none
+        consolidated away), once they have all answered or `timeout` passed; error replies
+        and malformed ones are left out. Interrupted if `stop` is set meanwhile."""
+        found = []
+        for reply in self._replies(key, request, timeout, target=zenoh.QueryTarget.ALL,
+                                   consolidation=zenoh.ConsolidationMode.NONE):
+            if reply.ok is not None:
+                try:
+                    found.append(msgspec.msgpack.decode(reply.ok.payload.to_bytes(), type=reply_type))
+                except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+                    log.warning("%s: a reply is not a %s: %s", key, reply_type.__name__, exc)
+        return found
+
+    def _replies(self, key: str, request: Message | None, timeout: float, **options: Any) -> Iterator[zenoh.Reply]:
+        """The replies to one query as they come, until the last (or `timeout`).
+
+        They come through a queue the calling thread waits on, a little at a time, so that
+        a stop request interrupts the wait (Interrupted): a plain Zenoh reply channel
+        blocks signal handlers until the query's timeout."""
         payload = encode(request) if request is not None else None
         replies: queue.SimpleQueue = queue.SimpleQueue()
-        self.session.get(
-            key,
-            zenoh.handlers.Callback(replies.put, lambda: replies.put(_NO_MORE_REPLIES)),
-            payload=payload,
-            encoding=MSGPACK if payload is not None else None,
-            timeout=timeout,
-            congestion_control=zenoh.CongestionControl.BLOCK,
-        )
+        self.session.get(key, zenoh.handlers.Callback(replies.put, lambda: replies.put(_NO_MORE_REPLIES)),
+                         payload=payload, encoding=MSGPACK if payload is not None else None, timeout=timeout,
+                         congestion_control=zenoh.CongestionControl.BLOCK, **options)
         while True:
             try:
                 reply = take(replies, STOP_POLL_S)
@@ -406,40 +427,8 @@ class Bus:
                     raise Interrupted(f"{key}: stopped while waiting for a reply") from None
                 continue
             if reply is _NO_MORE_REPLIES:
-                raise RequestError(f"{key}: no reply within {timeout:g} s (is the service running?)")
-            if reply.ok is not None:
-                try:
-                    return msgspec.msgpack.decode(reply.ok.payload.to_bytes(), type=reply_type)
-                except (msgspec.DecodeError, msgspec.ValidationError) as exc:
-                    raise RequestError(f"{key}: reply is not a {reply_type.__name__}: {exc}") from exc
-            raise RequestError(f"{key}: {_error_text(reply.err.payload.to_bytes())}")
-
-    def request_all(self, key: str, request: Message | None, reply_type: type[M], *,
-                    timeout: float = 2.0) -> list[M]:
-        """Every well-formed reply of every queryable on `key` (all of them asked, none
-        consolidated away), once they have all answered or `timeout` passed; error replies
-        and malformed ones are left out. Interrupted if `stop` is set meanwhile."""
-        payload = encode(request) if request is not None else None
-        replies: queue.SimpleQueue = queue.SimpleQueue()
-        self.session.get(key, zenoh.handlers.Callback(replies.put, lambda: replies.put(_NO_MORE_REPLIES)),
-                         payload=payload, encoding=MSGPACK if payload is not None else None, timeout=timeout,
-                         target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
-                         congestion_control=zenoh.CongestionControl.BLOCK)
-        found = []
-        while True:
-            try:
-                reply = take(replies, STOP_POLL_S)
-            except queue.Empty:
-                if self.stop.is_set():
-                    raise Interrupted(f"{key}: stopped while waiting for replies") from None
-                continue
-            if reply is _NO_MORE_REPLIES:
-                return found
-            if reply.ok is not None:
-                try:
-                    found.append(msgspec.msgpack.decode(reply.ok.payload.to_bytes(), type=reply_type))
-                except (msgspec.DecodeError, msgspec.ValidationError) as exc:
-                    log.warning("%s: a reply is not a %s: %s", key, reply_type.__name__, exc)
+                return
+            yield reply
 
     def request_async(self, key: str, request: Message | None, reply_type: type[M], inbox: queue.SimpleQueue,
                       tag: Any, *, timeout: float = 5.0) -> None:
