@@ -49,3 +49,13 @@ def test_a_flood_of_distinct_keys_is_counted_under_a_bounded_number_of_keys(bus:
     received = bus.counts()[0]
     assert len(received) == BoundedCounter.MAX_COUNTED_KEYS + 1
     assert sum(received.values()) == 600
+
+
+def test_two_subscriptions_of_one_key_count_each_sample_once_each(bus: Bus):
+    first, second = queue.SimpleQueue(), queue.SimpleQueue()
+    bus.subscribe_to("twice/clock", Clock, first)
+    bus.subscribe_to("twice/clock", Clock, second)
+    bus.subscribe_to("never/clock", Clock, first)  # nothing comes: no key with a count of 0
+    bus.session.put("twice/clock", msgspec.msgpack.encode(Clock(stamp_ns=1)))
+    wait_for(lambda: first.qsize() == 1 and second.qsize() == 1, timeout=5, what="both deliveries")
+    assert bus.counts()[0] == {"twice/clock": 2}

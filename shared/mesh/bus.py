@@ -276,13 +276,14 @@ class Bus:
         received = BoundedCounter()
         with self._lock:
             decoded_here, malformed, missed = dict(self.received), dict(self.malformed), dict(self.missed)
-        for key, cell in self._fixed_key_counts:
-            received.add(key, cell[0])
         # (a dict copy is one step under the GIL: the callback threads may count meanwhile)
-        for counts in [decoded_here, *(dict(counter) for counter in self._wildcard_counts)]:
-            for key, count in counts.items():
+        pairs = [(key, cell[0]) for key, cell in self._fixed_key_counts]
+        for counts in [decoded_here, *map(dict, self._wildcard_counts)]:
+            pairs += counts.items()
+        for key, count in pairs:
+            if count:
                 received.add(key, count)
-        return {key: count for key, count in received.items() if count}, malformed, missed
+        return dict(received), malformed, missed
 
     def count_missed(self, what: str, count: int) -> None:
         """`count` more inputs of kind `what` lost for good (counted in stats, logged)."""
@@ -309,12 +310,9 @@ class Bus:
     def decode(self, sample: RawSample, decoder: msgspec.msgpack.Decoder | None) -> Any:
         """Count the sample as received and decode it (None: count only); a malformed
         one is counted and logged, and gives None."""
-        return self._decode(sample.key, sample.payload, decoder)
-
-    def _decode(self, key: str, payload: bytes, decoder: msgspec.msgpack.Decoder | None) -> Any:
         with self._lock:
-            self.received.add(key)
-        return None if decoder is None else self._checked(key, payload, decoder)
+            self.received.add(sample.key)
+        return None if decoder is None else self._checked(sample.key, sample.payload, decoder)
 
     def _checked(self, key: str, payload: bytes, decoder: msgspec.msgpack.Decoder) -> Any:
         """The message of `payload`, checked whole; None for a malformed one (counted)."""

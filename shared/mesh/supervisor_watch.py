@@ -26,8 +26,8 @@ def supervisor_alive(pid: int) -> bool:
             os.kill(pid, 0)
         except ProcessLookupError:
             return False
-        except PermissionError:
-            return True
+        except PermissionError:  # someone else's: it exists
+            pass
         return True
     try:
         with open(f"/proc/{pid}/stat", "rb") as stat:

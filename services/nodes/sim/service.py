@@ -130,9 +130,8 @@ class _Rows:
                            x, y, theta, v, omega, applied[0], applied[1], contacts))
 
     def batch(self, joints: list[str], epoch: int, first: int = 0) -> StateBatch:
-        """The rows from `first` on as one batch."""
-        rows = self._rows[first:]
-        columns = [list(column) for column in zip(*rows, strict=True)] if rows else [[] for _ in self.FIELDS]
+        """The rows from `first` on (at least one) as one batch."""
+        columns = [list(column) for column in zip(*self._rows[first:], strict=True)]
         return StateBatch(joints=joints, epoch=epoch, **dict(zip(self.FIELDS, columns, strict=True)))
 
     def clear(self) -> None:
