@@ -31,6 +31,7 @@ import msgspec
 import zenoh
 
 from shared.contract.messages import ErrorReply, Message
+from shared.mesh import reach
 from shared.mesh.session import Interrupted, wait_for_links_to_settle
 
 MSGPACK = zenoh.Encoding("application/msgpack")
@@ -389,7 +390,7 @@ class Bus:
                 except (msgspec.DecodeError, msgspec.ValidationError) as exc:
                     raise RequestError(f"{key}: reply is not a {reply_type.__name__}: {exc}") from exc
             raise RequestError(f"{key}: {_error_text(reply.err.payload.to_bytes())}")
-        raise RequestError(f"{key}: no reply within {timeout:g} s (is the service running?)")
+        raise RequestError(f"{key}: no reply within {timeout:g} s (is the service running?{reach.hint()})")
 
     def request_all(self, key: str, request: Message | None, reply_type: type[M], *,
                     timeout: float = 2.0) -> list[M]:
@@ -448,7 +449,8 @@ class Bus:
 
         def on_done() -> None:
             if not answered.is_set():
-                inbox.put(Answer(tag, error=f"{key}: no reply within {timeout:g} s (is the service running?)"))
+                inbox.put(Answer(tag, error=f"{key}: no reply within {timeout:g} s (is the service running?"
+                                               f"{reach.hint()})"))
 
         payload = encode(request) if request is not None else None
         self.session.get(key, zenoh.handlers.Callback(on_reply, on_done), payload=payload,
@@ -470,7 +472,8 @@ class Bus:
             try:
                 return self.request(key, request, reply_type, timeout=min(attempt_timeout, timeout))
             except RequestError as exc:
-                if "no reply" not in str(exc) or time.monotonic() > deadline:
+                # No answer while this host cannot reach some peers: say so now, not at the deadline.
+                if "no reply" not in str(exc) or time.monotonic() > deadline or reach.hint():
                     raise
             if self.stop.wait(0.1):
                 raise Interrupted(f"{key}: stopped while waiting for the service to answer")

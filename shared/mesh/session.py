@@ -2,7 +2,11 @@
 
 Defaults give a local mesh that needs no router and no multicast: the simulator (the
 "hub") listens on `tcp/127.0.0.1:7447`, every other peer connects there and listens on an
-ephemeral loopback port, and gossip scouting lets the peers find each other directly.
+ephemeral port, and gossip scouting lets the peers find each other directly. A peer
+listens on the address its host reaches the hub from (`listen_endpoint_toward`): loopback
+for a hub on this host, the host's own address on the way to a hub on another, so that
+the address it gossips is one the other hosts can reach (a router does not relay between
+peers that cannot reach each other; shared/mesh/reach.py says when two cannot).
 Precedence: explicit flags > `--config FILE` > `ZENOH_CONFIG` > these defaults.
 
 `--secure DIR` (the secrets of `wheelmesh secure init DIR`) makes a secure mesh instead:
@@ -24,6 +28,7 @@ import time
 import zenoh
 
 from shared.mesh.access_control import ROLES, access_control
+from shared.mesh.reach import watch_reach
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 DEFAULT_SECURE_ENDPOINT = "tls/127.0.0.1:7447"
@@ -99,11 +104,15 @@ def build_config(
             raise ZenohConfigError(f"cannot load Zenoh config {config_file}: {exc}") from exc
     else:
         config = zenoh.Config()
-        # Loopback defaults only when no file decides the network; a client listens on nothing.
-        if listen is None and mode != "client":
-            listen = [DEFAULT_ENDPOINT] if hub else [EPHEMERAL_LOOPBACK]
+        # Defaults only when no file decides the network; a client listens on nothing.
         if connect is None and not hub:
             connect = [DEFAULT_ENDPOINT]
+        if listen is None and mode != "client":
+            listen = [DEFAULT_ENDPOINT] if hub else [listen_endpoint_toward(connect or [])]
+    if hub and not config_file and mode in (None, "router"):
+        # Its admin space, read-only, tells each peer which peers the hub links that it
+        # does not (shared/mesh/reach.py): a half-mesh across hosts is said, not silent.
+        _insert(config, "adminspace", {"enabled": True, "permissions": {"read": True, "write": False}})
     if mode is None and hub and not config_file:
         # The hub routes for peers that are not (yet) linked to each other: without it,
         # what a peer publishes before gossip has linked it to a newcomer is lost.
@@ -123,6 +132,35 @@ def build_config(
     if not config_file or multicast_scouting:
         _insert(config, "scouting/multicast/enabled", multicast_scouting)
     return config
+
+
+def listen_endpoint_toward(connect: list[str]) -> str:
+    """An ephemeral TCP endpoint on the address this host reaches the first of `connect`
+    from (the kernel's choice of source address; no packet is sent): loopback for a hub
+    on this host, this host's own address on the network toward a hub on another."""
+    for endpoint in connect:
+        host = _endpoint_host(endpoint)
+        if host is None:
+            continue
+        try:
+            family, _, _, _, address = socket.getaddrinfo(host, 7447, proto=socket.IPPROTO_UDP)[0]
+            with socket.socket(family, socket.SOCK_DGRAM) as probe:
+                probe.connect(address[:2])
+                source = probe.getsockname()[0]
+        except OSError:
+            continue  # not resolvable or not routable now: Zenoh will say so when it connects
+        return f"tcp/[{source}]:0" if ":" in source else f"tcp/{source}:0"
+    return EPHEMERAL_LOOPBACK
+
+
+def _endpoint_host(endpoint: str) -> str | None:
+    """The host of a `proto/host:port` endpoint (`[v6]` unbracketed), None if it has none."""
+    _, _, address = endpoint.partition("/")
+    address = address.split("#", 1)[0].split("?", 1)[0]
+    host, _, port = address.rpartition(":")
+    if not host or not port:
+        return None
+    return host[1:-1] if host.startswith("[") and host.endswith("]") else host
 
 
 def config_from_args(args: argparse.Namespace, *, hub: bool = False, role: str | None = None) -> zenoh.Config:
@@ -205,7 +243,8 @@ def free_port() -> int:
 def open_session(config: zenoh.Config, *, stop: threading.Event | None = None) -> zenoh.Session:
     """`zenoh.open(config)`, on a helper thread: a client waiting for its router blocks
     inside Zenoh (up to its connect timeout) where no signal handler can run, so the
-    caller's thread waits instead, and gives up (Interrupted) as soon as `stop` is set."""
+    caller's thread waits instead, and gives up (Interrupted) as soon as `stop` is set.
+    A peer session's links are then watched against its hub's (shared/mesh/reach.py)."""
     outcome: dict[str, object] = {}
 
     def open_it() -> None:
@@ -222,7 +261,9 @@ def open_session(config: zenoh.Config, *, stop: threading.Event | None = None) -
             raise Interrupted("stopped while opening the Zenoh session")
     if "error" in outcome:
         raise ZenohConfigError(f"cannot open Zenoh session: {outcome['error']}") from outcome["error"]
-    return outcome["session"]
+    session = outcome["session"]
+    watch_reach(session, config)
+    return session
 
 
 def wait_for_links_to_settle(

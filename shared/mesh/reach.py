@@ -1,0 +1,137 @@
+"""Whether a peer is linked to every peer its hub links: a half-mesh said, not silent.
+
+Peers exchange data over direct links only: a router does not relay between two peers
+(Zenoh routes peer to peer), so two peers on hosts that cannot open a link to each other
+never hear each other, while both still hear the hub. Nothing in Zenoh says so. The hub
+(the sim's router, shared/mesh/session.py) serves its admin space read-only; every peer
+session asks it every `CHECK_PERIOD_S` which peers it links, and logs once, as one line
+naming the host, each peer the hub links and this one does not (after `GRACE_S`: gossip
+takes a moment to link a newcomer), and once more when the two are linked again.
+
+A request that found no reply says, beside its own words, which peers this process
+cannot reach (`hint()`), so a mission waiting for a service on such a host names it.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+import weakref
+
+import zenoh
+
+CHECK_PERIOD_S = 2.0
+GRACE_S = 3.5
+QUERY_TIMEOUT_S = 1.5
+log = logging.getLogger("wheelmesh.reach")
+_WATCHES: weakref.WeakSet[ReachWatch] = weakref.WeakSet()
+
+
+def peers_of_router(report: dict) -> dict[str, str]:
+    """The peers a router's admin report (`@/<zid>/router`) links, zid -> the host it
+    sees each at (its link's far end)."""
+    peers = {}
+    for entry in report.get("sessions", []):
+        if entry.get("whatami") != "peer":
+            continue
+        links = entry.get("links") or [{}]
+        peers[str(entry.get("peer"))] = _host_of(str(links[0].get("dst", "")))
+    return peers
+
+
+def _host_of(locator: str) -> str:
+    address = locator.partition("/")[2]
+    host = address.rpartition(":")[0] or address
+    return host.strip("[]") or "an unknown host"
+
+
+class ReachWatch:
+    """Compares, every few seconds, the peers `session` links with those its routers link."""
+
+    def __init__(self, session: zenoh.Session, *, endpoints: list[str]):
+        self.session = session
+        self.endpoints = endpoints
+        self.me = str(session.info.zid())
+        self.missing_since: dict[str, float] = {}
+        self.reported: dict[str, str] = {}  # zid -> host: said, and not linked since
+        self._lock = threading.Lock()
+        _WATCHES.add(self)
+
+    def start(self) -> None:
+        threading.Thread(target=self._run, name="zenoh-reach", daemon=True).start()
+
+    def _run(self) -> None:
+        while not self.session.is_closed():
+            try:
+                self.check()
+            except Exception as exc:  # a session closing under the query: the end
+                if not self.session.is_closed():
+                    log.debug("reach check failed: %s", exc)
+            time.sleep(CHECK_PERIOD_S)
+
+    def check(self, now: float | None = None) -> None:
+        hub_peers = self._hub_peers()
+        mine = {str(zid) for zid in self.session.info.peers_zid()}
+        self.compare(hub_peers, mine, time.monotonic() if now is None else now)
+
+    def compare(self, hub_peers: dict[str, str], mine: set[str], now: float) -> None:
+        missing = {zid: host for zid, host in hub_peers.items() if zid != self.me and zid not in mine}
+        with self._lock:
+            for zid in list(self.missing_since):
+                if zid not in missing:
+                    del self.missing_since[zid]
+            for zid, host in list(self.reported.items()):
+                if zid in mine:
+                    del self.reported[zid]
+                    log.info("linked to peer %s on %s again", zid[:8], host)
+                elif zid not in hub_peers:
+                    del self.reported[zid]  # gone from the mesh altogether
+            newly: dict[str, list[str]] = {}
+            for zid, host in missing.items():
+                since = self.missing_since.setdefault(zid, now)
+                if now - since >= GRACE_S and zid not in self.reported:
+                    self.reported[zid] = host
+                    newly.setdefault(host, []).append(zid[:8])
+        for host, zids in newly.items():
+            log.warning("no link to %d peer(s) on %s (%s), which the hub %s links: neither side hears what the "
+                        "other publishes. Each host must reach the address the other listens on: start the "
+                        "services with --listen tcp/<their host's address>:0, or as clients of the hub "
+                        "(--zenoh-mode client)", len(zids), host, " ".join(zids), ", ".join(self.endpoints))
+
+    def unreachable(self) -> dict[str, str]:
+        with self._lock:
+            return dict(self.reported)
+
+    def _hub_peers(self) -> dict[str, str]:
+        peers: dict[str, str] = {}
+        for router in self.session.info.routers_zid():
+            for reply in self.session.get(f"@/{router}/router", timeout=QUERY_TIMEOUT_S):
+                if reply.ok is None:
+                    continue
+                try:
+                    peers |= peers_of_router(json.loads(reply.ok.payload.to_bytes()))
+                except ValueError:
+                    continue
+        return peers
+
+
+def watch_reach(session: zenoh.Session, config: zenoh.Config) -> None:
+    """Start a ReachWatch for a peer session (a client reaches all through its router;
+    a router is the hub)."""
+    try:
+        mode = json.loads(config.get_json("mode"))
+        endpoints = json.loads(config.get_json("connect/endpoints")) or []
+    except Exception:
+        return
+    if mode in (None, "peer") and endpoints:
+        ReachWatch(session, endpoints=[str(e) for e in endpoints]).start()
+
+
+def hint() -> str:
+    """What this process's peer sessions cannot reach, as a clause ('' if nothing)."""
+    hosts = sorted({host for watch in list(_WATCHES) for host in watch.unreachable().values()})
+    if not hosts:
+        return ""
+    return f"; this host has no link to the peers on {', '.join(hosts)} (see the warning above)"

@@ -1,0 +1,69 @@
+"""A peer's links against its hub's: a half-mesh said once per host, and again when mended
+(shared/mesh/reach.py); a peer listens where its host reaches the hub from."""
+
+import json
+import logging
+
+from shared.mesh import reach
+from shared.mesh.session import EPHEMERAL_LOOPBACK, build_config, listen_endpoint_toward
+
+
+def setting(config, key):
+    return json.loads(config.get_json(key))
+
+
+class _Info:
+    @staticmethod
+    def zid():
+        return "me" * 16
+
+
+class _Session:
+    info = _Info()
+
+
+def test_the_peers_of_a_router_report_are_its_peer_sessions_with_their_hosts():
+    report = {"sessions": [
+        {"peer": "aa", "whatami": "peer", "links": [{"src": "tcp/10.0.1.2:7447", "dst": "tcp/10.0.3.2:50448"}]},
+        {"peer": "bb", "whatami": "client", "links": [{"src": "tcp/10.0.1.2:7447", "dst": "tcp/10.0.2.2:1"}]},
+        {"peer": "cc", "whatami": "peer", "links": [{"dst": "tcp/[fd00::3]:4000"}]},
+    ]}
+    assert reach.peers_of_router(report) == {"aa": "10.0.3.2", "cc": "fd00::3"}
+
+
+def test_a_peer_the_hub_links_and_this_one_does_not_is_said_once_after_the_grace(caplog):
+    watch = reach.ReachWatch(_Session(), endpoints=["tcp/10.0.1.2:7447"])
+    hub = {"aa": "10.0.3.2", "bb": "10.0.3.2", "cc": "10.0.2.2", watch.me: "10.0.2.2"}
+    with caplog.at_level(logging.INFO, logger="wheelmesh.reach"):
+        watch.compare(hub, {"cc"}, now=0.0)
+        assert not caplog.records and reach.hint() == ""
+        watch.compare(hub, {"cc"}, now=reach.GRACE_S)
+        watch.compare(hub, {"cc"}, now=2 * reach.GRACE_S)
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 1 and "2 peer(s) on 10.0.3.2" in warnings[0] and "tcp/10.0.1.2:7447" in warnings[0]
+    assert "10.0.3.2" in reach.hint()
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="wheelmesh.reach"):
+        watch.compare(hub, {"aa", "bb", "cc"}, now=3 * reach.GRACE_S)
+    assert [r.getMessage() for r in caplog.records] == ["linked to peer aa on 10.0.3.2 again",
+                                                        "linked to peer bb on 10.0.3.2 again"]
+    assert watch.unreachable() == {} and reach.hint() == ""
+
+
+def test_a_peer_that_links_within_the_grace_is_never_said(caplog):
+    watch = reach.ReachWatch(_Session(), endpoints=["tcp/10.0.1.2:7447"])
+    with caplog.at_level(logging.INFO, logger="wheelmesh.reach"):
+        watch.compare({"aa": "10.0.3.2"}, set(), now=0.0)
+        watch.compare({"aa": "10.0.3.2"}, {"aa"}, now=reach.GRACE_S - 0.1)
+        watch.compare({"aa": "10.0.3.2"}, set(), now=reach.GRACE_S + 0.1)  # lost again: a new grace
+    assert not caplog.records
+
+
+def test_a_peer_listens_where_its_host_reaches_the_hub_from(monkeypatch):
+    monkeypatch.delenv("ZENOH_CONFIG", raising=False)
+    assert listen_endpoint_toward(["tcp/127.0.0.1:7447"]) == EPHEMERAL_LOOPBACK
+    assert listen_endpoint_toward(["tcp/localhost:7447"]) in (EPHEMERAL_LOOPBACK, "tcp/[::1]:0")
+    assert listen_endpoint_toward(["tcp/no-such-host.invalid:7447"]) == EPHEMERAL_LOOPBACK
+    assert listen_endpoint_toward([]) == EPHEMERAL_LOOPBACK
+    # the hub serves its admin space read-only, for the peers' reach check
+    assert setting(build_config(hub=True), "adminspace/permissions") == {"read": True, "write": False}
