@@ -65,6 +65,7 @@ JOINTS = ("left_wheel_joint", "right_wheel_joint")
 CHECKPOINT_PERIOD_S = 0.05  # wall s between checkpoint writes, at most
 STILL_M = 1e-3  # m and rad: a robot that moved less since its run's first tick has not moved
 START_RETRY_S = 2.0  # wall s between looks for a state to resume from, while there is none
+CATCH_UP_PATIENCE_S = 30.0  # wall s the missed rows are asked for again (the mission names a world held 30 s)
 # Encoder rows kept to integrate again after a reset from an earlier stamp (see `_reset`):
 # 10 s of sim time at 60 Hz, far more than a reset's request is ever late.
 RECENT_ENCODER_ROWS = 600
@@ -259,16 +260,21 @@ class OdometryService(Node):
         if not fresh:
             return []  # rows we have (published again), or from before a reset's stamp
         outs = []
-        if self.last_tick is not None and batch.tick[fresh[0]] > self.last_tick + 1:
-            outs += self._catch_up(batch.stamp_ns[fresh[0]])
+        # Rows are missing only before a batch whose first row is new (one that also holds
+        # rows we have, or rows before a reset's stamp, follows on from them).
+        if fresh[0] == 0 and self.last_tick is not None and batch.tick[0] > self.last_tick + 1:
+            outs += self._catch_up(batch.stamp_ns[0])
         out = self._integrate(batch)
         return outs + [out] if out is not None else outs
 
     def _catch_up(self, before_stamp_ns: int) -> list[OdometryBatch]:
         """Rows are missing before this batch (we were restarted, or a link was down): ask
-        the sim for them; what it no longer has is integrated as one arc, and counted."""
+        the sim for them, again while it does not answer (after a silent cut the link to it
+        can take seconds to reopen, while its history still holds the rows); what it no
+        longer has is integrated as one arc, and counted."""
         try:
-            missed = fetch_history(self.bus, self.keys.sim_history, StateBatch, self.last_stamp_ns, before_stamp_ns)
+            missed = fetch_history(self.bus, self.keys.sim_history, StateBatch, self.last_stamp_ns, before_stamp_ns,
+                                   patience=CATCH_UP_PATIENCE_S)
         except RequestError as exc:
             self.log.warning("could not fetch the missing rows: %s", exc)
             missed = []

@@ -11,16 +11,21 @@ got its history in some starts and not in others, with peers and with clients.)
 
 from __future__ import annotations
 
+import logging
 import threading
+import time
 from collections import deque
 
 import msgspec
 
 from shared.contract.messages import HistoryRequest, OdometryBatch, StateBatch, rows_after
-from shared.mesh.bus import BadRequest, Bus
+from shared.mesh.bus import BadRequest, Bus, RequestError
+from shared.mesh.session import Interrupted
 
 HISTORY_ROWS = 36_000  # rows kept: 600 s of sim time at 60 Hz, about 4 MB encoded
 MAX_ROWS_PER_REPLY = 6_000
+RETRY_FIRST_S, RETRY_MAX_S = 0.25, 4.0
+log = logging.getLogger("wheelmesh.history")
 
 
 class BatchHistory:
@@ -64,13 +69,27 @@ class BatchHistory:
 
 
 def fetch_history(bus: Bus, key: str, batch_type: type, after_stamp_ns: int, before_stamp_ns: int | None = None,
-                  *, timeout: float = 5.0) -> list:
+                  *, timeout: float = 5.0, patience: float = 0.0) -> list:
     """The batches of rows after `after_stamp_ns` (and before `before_stamp_ns`) that the
-    publisher on `key` still has, oldest first; RequestError if it does not answer."""
+    publisher on `key` still has, oldest first. A query that gets no answer (a link not
+    back yet after a cut: its transport reopens seconds after packets flow again) is asked
+    again, after 0.25 s, then twice as long each time up to 4 s, for `patience` wall
+    seconds in all; RequestError after that."""
     batches = []
+    deadline = time.monotonic() + patience
+    backoff = RETRY_FIRST_S
     while True:
-        reply = bus.request(key, HistoryRequest(after_stamp_ns=after_stamp_ns, max_rows=MAX_ROWS_PER_REPLY),
-                            batch_type, timeout=timeout)
+        try:
+            reply = bus.request(key, HistoryRequest(after_stamp_ns=after_stamp_ns, max_rows=MAX_ROWS_PER_REPLY),
+                                batch_type, timeout=timeout)
+        except RequestError as exc:
+            if time.monotonic() + backoff > deadline:
+                raise
+            log.info("%s; asking again in %g s", exc, backoff)
+            if bus.stop.wait(backoff):
+                raise Interrupted(f"{key}: stopped while fetching missed rows") from exc
+            backoff = min(2 * backoff, RETRY_MAX_S)
+            continue
         count = len(reply.stamp_ns)
         wanted = count if before_stamp_ns is None else sum(1 for stamp in reply.stamp_ns if stamp < before_stamp_ns)
         if wanted:
