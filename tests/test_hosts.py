@@ -1,0 +1,100 @@
+"""The mesh across three emulated hosts (network namespaces joined through a "wan"
+namespace and its userspace delay line, services/tools/emulated_hosts.py), each service
+started with the flags a user types: the sim on a, odometry, controller and mission on b,
+markers and both recorders on c (services/tools/hosts_lap.py). As root."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from services.tools.emulated_hosts import EmulatedHosts, unavailable_reason
+from services.tools.hosts_lap import HOSTS, HostLap, lap_across_hosts, wait_for_markers
+
+pytestmark = [pytest.mark.integration, pytest.mark.xdist_group("hosts")]
+
+
+def poses(summary: dict) -> dict:
+    return {(moment, frame): summary[moment][frame] for moment in ("initial", "final") for frame in ("true", "odom")}
+
+
+def assert_whole(lap: HostLap) -> None:
+    """The lap completed with its four drive markers and its closure, every service stopped
+    cleanly, the recordings written."""
+    assert lap.status == 0, lap.failure()
+    labels = sorted(m["label"] for m in lap.markers() if m["label"].startswith("lap"))
+    assert labels == [f"lap 1 leg {i}" for i in range(1, 5)], labels
+    closure = lap.summary["closure"]
+    assert closure["true_distance_from_start_m"] < 0.01 and closure["odom_error_m"] < 0.01, closure
+    assert lap.service_status == dict.fromkeys(lap.service_status, 0), (lap.service_status, lap.failure())
+    assert (lap.run_dir / "mission.rrd").stat().st_size > 0 and (lap.run_dir / "mission.mcap").stat().st_size > 0
+
+
+@pytest.fixture(scope="module")
+def hosts(tmp_path_factory: pytest.TempPathFactory) -> Iterator[EmulatedHosts]:
+    reason = unavailable_reason()
+    if reason is not None:
+        pytest.skip(reason)
+    with EmulatedHosts(HOSTS, tmp_path_factory.mktemp("hosts")) as emulated:
+        yield emulated
+
+
+@pytest.fixture(scope="module")
+def uncut(hosts: EmulatedHosts, tmp_path_factory: pytest.TempPathFactory) -> HostLap:
+    """A closed-loop lap without delay, loss or cut: what every other lap must equal."""
+    hosts.set_link()
+    lap = lap_across_hosts(hosts, tmp_path_factory.mktemp("uncut"))
+    assert_whole(lap)
+    return lap
+
+
+@pytest.fixture
+def link_reset(hosts: EmulatedHosts) -> Iterator[None]:
+    hosts.set_link()
+    yield
+    hosts.set_link()
+
+
+def test_default_flags_across_hosts_with_delay_and_loss_give_the_uncut_poses_to_the_bit(
+        hosts: EmulatedHosts, uncut: HostLap, tmp_path: Path, link_reset: None):
+    hosts.set_link(delay_ms=5, loss=0.01)
+    lap = lap_across_hosts(hosts, tmp_path / "slow")
+    assert_whole(lap)
+    assert poses(lap.summary) == poses(uncut.summary)
+    print(f"closed loop, one lap across 3 hosts: {uncut.wall_s:.1f} s at 0 ms, {lap.wall_s:.1f} s at 5 ms + 1 % loss")
+
+
+@pytest.mark.parametrize("cut_s", [1.0, 3.0, 5.0])
+def test_a_silent_cut_of_a_host_mid_lap_loses_nothing_the_mesh_still_holds(
+        hosts: EmulatedHosts, uncut: HostLap, tmp_path: Path, link_reset: None, cut_s: float):
+    def cut_b(emulated: EmulatedHosts, run_dir: Path) -> None:
+        wait_for_markers(run_dir, 2)  # the lap's first drive is under way
+        emulated.set_link(cut=["b"])  # packets dropped, links up: a Wi-Fi drop
+        time.sleep(cut_s)
+        emulated.set_link()
+
+    lap = lap_across_hosts(hosts, tmp_path / "cut", during=cut_b)
+    assert_whole(lap)
+    assert poses(lap.summary) == poses(uncut.summary), lap.log("odometry")[-3000:]
+    assert "lost for good" not in lap.log("odometry") + lap.log("controller")
+    print(f"b cut silently for {cut_s:g} s mid-lap: {lap.wall_s:.1f} s against {uncut.wall_s:.1f} s, same poses")
+
+
+def test_hosts_that_cannot_reach_each_other_are_named_within_seconds_and_clients_get_through(
+        hosts: EmulatedHosts, uncut: HostLap, tmp_path: Path, link_reset: None):
+    """b and c both reach the sim's host, not each other (a firewall between two subnets):
+    as peers, the mission says so in one line within seconds instead of waiting a minute
+    for the markers; as clients of the sim's router, the same lap completes."""
+    hosts.set_link(block=[("b", "c"), ("c", "b")])
+    lap = lap_across_hosts(hosts, tmp_path / "peers", timeout=60)
+    assert lap.status == 1, lap.failure()
+    assert lap.wall_s < 30, lap.wall_s
+    last = lap.log("mission").strip().splitlines()[-2:]
+    assert any(f"no link to the peers on {hosts.address('c')}" in line for line in last), last
+    assert f"peer(s) on {hosts.address('b')}" in lap.log("markers")
+    as_clients = lap_across_hosts(hosts, tmp_path / "clients", client=True)
+    assert_whole(as_clients)
+    assert poses(as_clients.summary) == poses(uncut.summary)
