@@ -5,6 +5,8 @@ markers and both recorders on c (services/tools/hosts_lap.py). As root."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -30,7 +32,7 @@ def assert_whole(lap: HostLap) -> None:
     closure = lap.summary["closure"]
     assert closure["true_distance_from_start_m"] < 0.01 and closure["odom_error_m"] < 0.01, closure
     assert lap.service_status == dict.fromkeys(lap.service_status, 0), (lap.service_status, lap.failure())
-    assert (lap.run_dir / "mission.rrd").stat().st_size > 0 and (lap.run_dir / "mission.mcap").stat().st_size > 0
+    assert lap.outputs["rrd"].stat().st_size > 0 and lap.outputs["mcap"].stat().st_size > 0
 
 
 @pytest.fixture(scope="module")
@@ -70,8 +72,8 @@ def test_default_flags_across_hosts_with_delay_and_loss_give_the_uncut_poses_to_
 @pytest.mark.parametrize("cut_s", [1.0, 3.0, 5.0])
 def test_a_silent_cut_of_a_host_mid_lap_loses_nothing_the_mesh_still_holds(
         hosts: EmulatedHosts, uncut: HostLap, tmp_path: Path, link_reset: None, cut_s: float):
-    def cut_b(emulated: EmulatedHosts, run_dir: Path) -> None:
-        wait_for_markers(run_dir, 2)  # the lap's first drive is under way
+    def cut_b(emulated: EmulatedHosts, markers: Path) -> None:
+        wait_for_markers(markers, 2)  # the lap's first drive is under way
         emulated.set_link(cut=["b"])  # packets dropped, links up: a Wi-Fi drop
         time.sleep(cut_s)
         emulated.set_link()
@@ -98,3 +100,36 @@ def test_hosts_that_cannot_reach_each_other_are_named_within_seconds_and_clients
     as_clients = lap_across_hosts(hosts, tmp_path / "clients", client=True)
     assert_whole(as_clients)
     assert poses(as_clients.summary) == poses(uncut.summary)
+
+
+@pytest.mark.parametrize("router", [False, True], ids=["peers", "a-router-per-host"])
+def test_each_host_starts_its_share_with_up_only(hosts: EmulatedHosts, uncut: HostLap, tmp_path: Path,
+                                                 link_reset: None, router: bool):
+    """`up --only sim --endpoint tcp/<a>:7447` on a, `up --only odometry,controller --connect
+    tcp/<a>:7447` on b, the markers and recorders likewise on c (with `--router`: each of b
+    and c with a router of its own linked to the sim's, its services that router's clients)."""
+    hosts.set_link(delay_ms=1)
+    lap = lap_across_hosts(hosts, tmp_path / "shares", by_up=True, router=router)
+    assert_whole(lap)
+    assert poses(lap.summary) == poses(uncut.summary)
+    if router:
+        assert "router pid" in lap.log("up.b") and "--zenoh-mode client" not in lap.log("up.a")
+
+
+def test_a_secure_mesh_across_hosts_whose_certificates_name_the_hub(hosts: EmulatedHosts, tmp_path: Path,
+                                                                     link_reset: None):
+    """Mutual TLS across the hosts, every service a client of the sim's router and its
+    access rules, the certificates made with `secure init --host <a>` (TLS verifies the
+    hub's name; nothing switches it off); open loop, with delay and loss."""
+    secrets = tmp_path / "secrets"
+    made = subprocess.run([sys.executable, "-m", "services.cli", "secure", "init", str(secrets), "--host",
+                           hosts.address("a")], capture_output=True, text=True)
+    assert made.returncode == 0, made.stderr
+    hosts.set_link(delay_ms=2, loss=0.01)
+    lap = lap_across_hosts(hosts, tmp_path / "secure", mode="open-loop", secure=secrets)
+    assert_whole(lap)
+    plain = lap_across_hosts(hosts, tmp_path / "plain", mode="open-loop")
+    assert_whole(plain)
+    assert poses(lap.summary) == poses(plain.summary)
+    print(f"open loop, one lap across 3 hosts at 2 ms + 1 % loss: secure {lap.wall_s:.1f} s, "
+          f"plain {plain.wall_s:.1f} s")

@@ -39,3 +39,14 @@ def test_a_broken_config_file_is_one_clear_error(tmp_path):
     path.write_text("{ mode: ")
     with pytest.raises(ZenohConfigError, match="cannot load Zenoh config"):
         build_config(config_file=str(path))
+
+
+def test_a_secure_client_of_a_hub_its_certificates_do_not_name_is_refused_at_once(tmp_path):
+    from services.tools.certificates import HOSTS, subject_names, write_secrets
+
+    write_secrets(tmp_path, subject_names([*HOSTS, "10.7.1.2", "hub.example"]), days=1)
+    for endpoint in ("tls/10.7.1.2:7447", "tls/hub.example:7447", "tls/127.0.0.1:7447"):
+        build_config(connect=[endpoint], secure=str(tmp_path), role="odometry")
+    with pytest.raises(ZenohConfigError, match=r"not 10\.7\.1\.3 \(the hub's host in tls/10\.7\.1\.3:7447\).*"
+                                               r"secure init DIR --host 10\.7\.1\.3"):
+        build_config(connect=["tls/10.7.1.3:7447"], secure=str(tmp_path), role="odometry")

@@ -30,37 +30,69 @@ PORT = 7447
 class HostLap:
     status: int | None  # the mission's exit status; None if it did not end in time
     wall_s: float
-    run_dir: Path
+    run_dir: Path  # the mission's (summary.json), and where each service's log and output is found
     service_status: dict[str, int | None] = field(default_factory=dict)
+    outputs: dict[str, Path] = field(default_factory=dict)  # "markers", "rrd", "mcap" -> file
 
     @property
     def summary(self) -> dict:
         return json.loads((self.run_dir / "summary.json").read_text())
 
     def log(self, name: str) -> str:
-        return (self.run_dir / f"{name}.log").read_text(errors="replace")
+        found = sorted(self.run_dir.rglob(f"{name}.log"))
+        return found[0].read_text(errors="replace") if found else ""
 
     def markers(self) -> list[dict]:
-        path = self.run_dir / "markers.jsonl"
+        path = self.outputs["markers"]
         return [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
 
     def failure(self) -> str:
         """What a failed lap's logs end with, for an assertion's message."""
-        return "\n".join(f"--- {name}\n{self.log(name)[-1500:]}" for name in ["mission", *PLACEMENT]
-                         if (self.run_dir / f"{name}.log").exists())
+        return "\n".join(f"--- {path.relative_to(self.run_dir)}\n{path.read_text(errors='replace')[-1500:]}"
+                         for path in sorted(self.run_dir.rglob("*.log")))
 
 
 def lap_across_hosts(hosts: EmulatedHosts, run_dir: Path, *, mode: str = "closed-loop", laps: int = 1,
-                     secure: Path | None = None, client: bool = False,
+                     secure: Path | None = None, client: bool = False, by_up: bool = False, router: bool = False,
                      during: Callable[[EmulatedHosts, Path], None] | None = None,
                      timeout: float = 240.0) -> HostLap:
     """One mission across `hosts` (placed as PLACEMENT); see the module docstring.
-    `client` starts every service but the sim as a client of the sim's router."""
+    `client` starts every service but the sim as a client of the sim's router; `by_up`
+    starts each host's share with `wheelmesh up --only ...` (`router`: with a router of
+    its own on b and c) instead of one command per service."""
     run_dir.mkdir(parents=True, exist_ok=True)
     scheme = "tls" if secure else "tcp"
     hub = f"{scheme}/{hosts.address(PLACEMENT['sim'])}:{PORT}"
     mesh = ["--secure", str(secure)] if secure else []
     joined = [*mesh, "--connect", hub, *(["--zenoh-mode", "client"] if client else [])]
+    if by_up:
+        processes = _start_shares(hosts, run_dir, hub, mesh, mode, router)
+        outputs = {"markers": run_dir / "c" / "markers.jsonl", "rrd": run_dir / "c" / "mission.rrd",
+                   "mcap": run_dir / "c" / "mission.mcap"}
+    else:
+        processes = _start_services(hosts, run_dir, hub, mesh, joined, mode)
+        outputs = {"markers": run_dir / "markers.jsonl", "rrd": run_dir / "mission.rrd",
+                   "mcap": run_dir / "mission.mcap"}
+    mission = None
+    started = time.monotonic()
+    status: int | None = None
+    try:
+        mission = hosts.start(PLACEMENT["mission"], ["mission", "boxes", "--laps", str(laps), *joined,
+                                                     "--run-dir", str(run_dir)], run_dir / "mission.log")
+        if during is not None:
+            during(hosts, outputs["markers"])
+        try:
+            status = mission.wait(timeout=max(1.0, timeout - (time.monotonic() - started)))
+        except subprocess.TimeoutExpired:
+            status = None
+        wall_s = time.monotonic() - started
+    finally:
+        service_status = _stop([mission, *processes.values()], list(processes))
+    return HostLap(status=status, wall_s=wall_s, run_dir=run_dir, service_status=service_status, outputs=outputs)
+
+
+def _start_services(hosts: EmulatedHosts, run_dir: Path, hub: str, mesh: list[str], joined: list[str],
+                    mode: str) -> dict[str, subprocess.Popen]:
     argv = {
         "sim": ["sim", *mesh, "--listen", hub, "--lockstep", "--realtime-factor", "0"],
         "odometry": ["odometry", *joined, "--checkpoint", str(run_dir / "odometry.checkpoint")],
@@ -69,28 +101,24 @@ def lap_across_hosts(hosts: EmulatedHosts, run_dir: Path, *, mode: str = "closed
         "recorder": ["recorder", *joined, "--save", str(run_dir / "mission.rrd"), "--no-png"],
         "record": ["record", *joined, "--output", str(run_dir / "mission.mcap")],
     }
-    services = {name: hosts.start(PLACEMENT[name], command, run_dir / f"{name}.log") for name, command in argv.items()}
-    mission = None
-    started = time.monotonic()
-    status: int | None = None
-    try:
-        mission = hosts.start(PLACEMENT["mission"], ["mission", "boxes", "--laps", str(laps), *joined,
-                                                     "--run-dir", str(run_dir)], run_dir / "mission.log")
-        if during is not None:
-            during(hosts, run_dir)
-        try:
-            status = mission.wait(timeout=max(1.0, timeout - (time.monotonic() - started)))
-        except subprocess.TimeoutExpired:
-            status = None
-        wall_s = time.monotonic() - started
-    finally:
-        service_status = _stop([mission, *services.values()], list(services))
-    return HostLap(status=status, wall_s=wall_s, run_dir=run_dir, service_status=service_status)
+    return {name: hosts.start(PLACEMENT[name], command, run_dir / f"{name}.log") for name, command in argv.items()}
 
 
-def wait_for_markers(run_dir: Path, count: int, timeout: float = 120.0) -> None:
+def _start_shares(hosts: EmulatedHosts, run_dir: Path, hub: str, mesh: list[str], mode: str,
+                  router: bool) -> dict[str, subprocess.Popen]:
+    """`wheelmesh up --only <this host's services>` on each host, in lockstep as fast as it goes."""
+    common = [*mesh, "--realtime-factor", "0", "--mode", mode, "--restarts", "0"]
+    shares = {}
+    for host in HOSTS:
+        services = [name for name, placed in PLACEMENT.items() if placed == host and name != "mission"]
+        where = ["--endpoint", hub] if "sim" in services else ["--connect", hub, *(["--router"] if router else [])]
+        shares[f"up.{host}"] = hosts.start(host, ["up", "--only", ",".join(services), *where, *common,
+                                                  "--run-dir", str(run_dir / host)], run_dir / f"up.{host}.log")
+    return shares
+
+
+def wait_for_markers(path: Path, count: int, timeout: float = 120.0) -> None:
     """Until `count` markers are in the run's markers.jsonl (a point mid-lap to cut at)."""
-    path = run_dir / "markers.jsonl"
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if path.exists() and len(path.read_text().splitlines()) >= count:

@@ -43,6 +43,7 @@ from shared.mesh.session import (
     DEFAULT_SECURE_ENDPOINT,
     ZenohConfigError,
     build_config,
+    free_port,
     open_session,
 )
 from shared.mesh.supervisor_watch import SUPERVISOR_PID_ENV
@@ -50,7 +51,7 @@ from shared.mesh.supervisor_watch import SUPERVISOR_PID_ENV
 log = logging.getLogger("wheelmesh.supervision")
 REPO = Path(__file__).resolve().parents[2]
 PASSIVE_ROLES = ("markers", "recorder", "record")  # they follow; nobody waits for them: niced when placed
-STOP_ORDER = ("controller", "odometry", "markers", "recorder", "record", "sim")
+STOP_ORDER = ("controller", "odometry", "markers", "recorder", "record", "sim", "router")
 READY_TIMEOUT_S = 60.0
 WATCH_PERIOD_S = 0.2  # wall s between looks at the service processes
 RESTART_PAUSE_S = (0.2, 1.0, 2.0, 5.0)  # wall s before the 1st, 2nd, 3rd, later restart of a service
@@ -164,6 +165,9 @@ class MeshOptions:
     ros2: bool = False  # the ROS 2 bridge too (`wheelmesh ros2`, the ros2 extra)
     rosbag2: bool = False  # a rosbag2 bag beside the MCAP recording
     without: list[str] = field(default_factory=list)  # services of the mesh not started (e.g. controller)
+    only: list[str] = field(default_factory=list)  # this host's share of the mesh (empty: every service)
+    hub_elsewhere: bool = False  # the sim runs on another host, at `endpoint`: it is not started here
+    local_router: bool = False  # a router on this host, linked to the hub; this host's services its clients
     replace: dict[str, Replacement] = field(default_factory=dict)  # service -> the program run in its place
     # The sim's stepping thread on a core of its own (shared/mesh/placement.py); the default
     # as `--placement`'s: $WHEELMESH_PLACEMENT, else off.
@@ -255,6 +259,9 @@ def mesh_options(args: argparse.Namespace) -> MeshOptions:
         except ZenohConfigError as exc:
             raise ConfigError(str(exc)) from exc
     replace = replacements(args.replace, without=args.without)
+    only, hub_elsewhere, local_router = host_share(args)
+    if hub_elsewhere:
+        endpoint = args.connect
     return MeshOptions(
         robot=robots[0], robots=robots if len(robots) > 1 else [], world=args.world, endpoint=endpoint,
         run_dir=args.run_dir or new_run_dir(), secure=args.secure,
@@ -262,9 +269,54 @@ def mesh_options(args: argparse.Namespace) -> MeshOptions:
         lockstep=args.pacing == "lockstep",
         realtime_factor=args.realtime_factor, record=not args.no_record, gui=args.gui,
         log_level=args.log_level, sim_args=list(args.sim_arg), restarts=args.restarts, viewer=args.viewer,
-        ros2=args.ros2, rosbag2=args.rosbag2, without=list(args.without), replace=replace,
-        placement=args.placement == "auto",
+        ros2=args.ros2 or "ros2" in only, rosbag2=args.rosbag2, without=list(args.without), replace=replace,
+        placement=args.placement == "auto", only=only, hub_elsewhere=hub_elsewhere, local_router=local_router,
     )
+
+
+SHARE_SERVICES = ("sim", *OPTIONAL_SERVICES, "ros2")
+
+
+def add_share_arguments(parser: argparse.ArgumentParser) -> None:
+    """`up`'s flags for one host's share of a mesh that spans several (docs/deploy.md)."""
+    parser.add_argument("--only", default=None, metavar="SERVICE,...",
+                        help=f"start only these services on this host ({', '.join(SHARE_SERVICES)}), e.g. "
+                             "--only sim --endpoint tcp/<this host>:7447 on one host and --only odometry,controller "
+                             "--connect tcp/<that host>:7447 on another")
+    parser.add_argument("--connect", default=None, metavar="ENDPOINT",
+                        help="the hub (the sim) runs on another host, at ENDPOINT: the services here join it and "
+                             "no sim is started here")
+    parser.add_argument("--router", action="store_true",
+                        help="with --connect: a Zenoh router on this host linked to the hub, and the services here "
+                             "its clients (one link per host across the network)")
+
+
+def host_share(args: argparse.Namespace) -> tuple[list[str], bool, bool]:
+    """`--only`, `--connect` and `--router`, checked: (services, hub elsewhere, local router)."""
+    only_flag, connect, router = getattr(args, "only", None), getattr(args, "connect", None), getattr(args, "router",
+                                                                                                       False)
+    only = [name.strip() for name in only_flag.split(",")] if only_flag is not None else []
+    unknown = [name for name in only if name not in SHARE_SERVICES]
+    if unknown or (only_flag is not None and not only):
+        raise ConfigError(f"--only {only_flag!r}: services are {', '.join(SHARE_SERVICES)}")
+    if only and args.without:
+        raise ConfigError("--only and --without: give one or the other")
+    if connect is not None:
+        if args.endpoint is not None:
+            raise ConfigError("--connect (a hub on another host) and --endpoint (the hub here): give one")
+        if "sim" in only:
+            raise ConfigError("--only sim with --connect: the sim is the hub; start it with --endpoint "
+                              "tcp/<this host's address>:7447")
+        if args.secure is not None:
+            try:
+                build_config(connect=[connect], secure=args.secure, role="mission")
+            except ZenohConfigError as exc:
+                raise ConfigError(str(exc)) from exc
+        elif not connect.startswith("tcp/"):
+            raise ConfigError(f"--connect {connect!r}: expected tcp/<host>:<port> (tls/ with --secure)")
+    elif router:
+        raise ConfigError("--router links this host to a hub on another: it needs --connect")
+    return only, connect is not None, router
 
 
 REPLACEABLE_SERVICES = ("sim", *OPTIONAL_SERVICES, "ros2")
@@ -350,7 +402,20 @@ class ServiceMesh:
         self.bus: Bus | None = None
         self.died: ServiceDied | None = None  # the first service that exited under `watch`
         self.restarted: dict[str, int] = {}  # service -> times started again
+        scheme = "tls" if options.secure else "tcp"
+        self.local_endpoint = f"{scheme}/127.0.0.1:{free_port()}" if options.local_router else ""
         self._lock = threading.Lock()
+
+    def _starts_here(self, service: str) -> bool:
+        o = self.options
+        if service == "sim" and o.hub_elsewhere:
+            return False
+        return service in o.only if o.only else service not in o.without
+
+    @property
+    def joined_endpoint(self) -> str:
+        """What this host's services connect to: the hub, or this host's router linked to it."""
+        return self.local_endpoint if self.options.local_router else self.options.endpoint
 
     def _common(self, robot: str) -> list[str]:
         common = ["--robot", robot, *(["--secure", self.options.secure] if self.options.secure else [])]
@@ -362,7 +427,7 @@ class ServiceMesh:
         """Service name -> its command line. A fleet's per-robot services are named (and
         write files named) with their robot: `odometry.a`, `markers.a.jsonl`."""
         o = self.options
-        connect = ["--connect", o.endpoint]
+        connect = ["--connect", self.joined_endpoint, *(["--zenoh-mode", "client"] if o.local_router else [])]
         params = ["--params", o.params] if o.params else []
         pacing = (["--lockstep"] if o.lockstep else []) + ["--realtime-factor", str(o.realtime_factor)]
         fleet = len(self.fleet) > 1
@@ -397,7 +462,10 @@ class ServiceMesh:
             viewer = [] if o.viewer is None else ["--connect-viewer", viewer_url(o.viewer)]
             commands["recorder"] = (self.keys, ["recorder", *connect, *robots, "--save", str(o.run_dir / "mission.rrd"),
                                                 *viewer])
-        commands = {name: command for name, command in commands.items() if name.split(".")[0] not in o.without}
+        commands = {name: command for name, command in commands.items() if self._starts_here(name.split(".")[0])}
+        if o.local_router:
+            commands = {"router": (self.keys, ["router", "--listen", self.local_endpoint, "--connect", o.endpoint]),
+                        **commands}
         self.roles = {name: (keys, argv[0]) for name, (keys, argv) in commands.items()}
         return {name: [argv[0], *self._common(keys.robot), *argv[1:]] for name, (keys, argv) in commands.items()}
 
@@ -420,17 +488,22 @@ class ServiceMesh:
                                                      for name, service in self.services.items()),
                  self.options.run_dir)
         # Our own session only after every child is spawned: never fork with a session open.
-        config = build_config(connect=[self.options.endpoint], secure=self.options.secure, role="mission")
+        config = build_config(connect=[self.joined_endpoint], secure=self.options.secure, role="mission",
+                              mode="client" if self.options.local_router else None)
         self.bus = Bus(open_session(config, stop=self.stop_event), stop=self.stop_event)
 
     def wait_ready(self, timeout: float = READY_TIMEOUT_S) -> SimInfo:
         """Until every service answers over Zenoh; the simulator's world description."""
         deadline = time.monotonic() + timeout
         info: SimInfo | None = None
-        for name, service in self.services.items():
-            keys, role = self.roles[name]
-            if service.replacement is not None and role != "sim":
-                continue  # a program of the user's need not answer `<service>/stats`: what uses it waits for it
+        # The hub on another host first: this host's share is ready once it answers too.
+        waited = [("sim", "sim")] if self.options.hub_elsewhere else []
+        waited += [(name, self.roles[name][1]) for name, service in self.services.items()
+                   # A program of the user's need not answer `<service>/stats` (what uses it waits
+                   # for it), and a router answers nothing: its clients' answers come through it.
+                   if self.roles[name][1] != "router" and (service.replacement is None or self.roles[name][1] == "sim")]
+        for index, (name, role) in enumerate(waited):
+            keys = self.roles[name][0] if name in self.roles else self.keys
             # The sim answers for every robot of its world; the others for their own.
             asks = [(k.sim_info, SimInfo) for k in self.fleet] if role == "sim" else [(keys.stats(role), ServiceStats)]
             for key, reply_type in asks:
@@ -438,8 +511,9 @@ class ServiceMesh:
                     reply = self.bus.request_when_answering(key, None, reply_type, alive=self.check_alive,
                                                             timeout=max(deadline - time.monotonic(), 0.0))
                 except RequestError as exc:
-                    waiting = list(self.services)[list(self.services).index(name):]
-                    raise RuntimeError(f"not ready within {timeout:g} s: {', '.join(waiting)} ({exc})") from exc
+                    waiting = ", ".join(n if n in self.services else f"the sim at {self.options.endpoint}"
+                                        for n, _role in waited[index:])
+                    raise RuntimeError(f"not ready within {timeout:g} s: {waiting} ({exc})") from exc
                 if role == "sim" and info is None:
                     info = reply
         return info

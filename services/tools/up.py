@@ -11,12 +11,13 @@ import signal
 import sys
 import threading
 
-from services.tools.supervision import ServiceMesh, add_mesh_arguments, mesh_options
+from services.tools.supervision import ServiceMesh, add_mesh_arguments, add_share_arguments, mesh_options
 from shared.mesh.session import Interrupted
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_mesh_arguments(parser)
+    add_share_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -18,6 +18,8 @@ shared/mesh/access_control.py on what each role may do.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import ipaddress
 import json
 import logging
 import os
@@ -26,6 +28,7 @@ import threading
 import time
 
 import zenoh
+from cryptography import x509
 
 from shared.mesh.access_control import ROLES, access_control
 from shared.mesh.reach import watch_reach
@@ -227,10 +230,38 @@ def _secure_config(secrets: str, role: str | None, *, mode: str | None, connect:
         if not os.path.isfile(path):
             raise ZenohConfigError(f"--secure {secrets}: {os.path.basename(path)} is missing "
                                    f"(create the secrets with `wheelmesh secure init {secrets}`)")
+    for endpoint in settings.get("connect/endpoints", []):
+        _check_named(endpoint, str(settings["transport/link/tls/connect_certificate"]), secrets)
     config = zenoh.Config()
     for key, value in settings.items():
         _insert(config, key, value)
     return config
+
+
+def _check_named(endpoint: str, certificate_path: str, secrets: str) -> None:
+    """The hub's certificate must name the host a client connects to, or TLS refuses the
+    link (after the client's whole connect timeout, in words that do not say why). Every
+    role's certificate names the same hosts (`wheelmesh secure init --host`): this
+    session's own tells, at once."""
+    host = _endpoint_host(endpoint)
+    if host is None:
+        return
+    with open(certificate_path, "rb") as file:
+        try:
+            certificate = x509.load_pem_x509_certificate(file.read())
+            names = certificate.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+        except (ValueError, x509.ExtensionNotFound) as exc:
+            raise ZenohConfigError(f"--secure {secrets}: {os.path.basename(certificate_path)} is not a certificate "
+                                   f"with host names ({exc})") from exc
+    named = [str(n) for n in names.get_values_for_type(x509.DNSName)]
+    named += [str(n) for n in names.get_values_for_type(x509.IPAddress)]
+    with contextlib.suppress(ValueError):  # an address in its canonical form, as the names list it
+        host = str(ipaddress.ip_address(host))
+    if host not in named:
+        raise ZenohConfigError(
+            f"--secure {secrets}: its certificates name {', '.join(named)}, not {host} (the hub's host in "
+            f"{endpoint}): TLS would refuse the link. Make secrets that name it: `wheelmesh secure init DIR "
+            f"--host {host}`, and give every host a copy")
 
 
 def free_port() -> int:
