@@ -15,12 +15,9 @@ import pytest
 
 from services.tools.emulated_hosts import EmulatedHosts, unavailable_reason
 from services.tools.hosts_lap import HOSTS, HostLap, lap_across_hosts, wait_for_markers
+from services.tools.hosts_lap import final_poses as poses
 
 pytestmark = [pytest.mark.integration, pytest.mark.xdist_group("hosts")]
-
-
-def poses(summary: dict) -> dict:
-    return {(moment, frame): summary[moment][frame] for moment in ("initial", "final") for frame in ("true", "odom")}
 
 
 def assert_whole(lap: HostLap) -> None:

@@ -26,6 +26,12 @@ PLACEMENT = {"sim": "a", "odometry": "b", "controller": "b", "mission": "b", "ma
 PORT = 7447
 
 
+def final_poses(summary: dict) -> dict:
+    """The poses a run's summary.json gives at its start and end, true and estimated (not
+    the end's stamp: when the mission saw the last goal done depends on the timing)."""
+    return {(moment, frame): summary[moment][frame] for moment in ("initial", "final") for frame in ("true", "odom")}
+
+
 @dataclass
 class HostLap:
     status: int | None  # the mission's exit status; None if it did not end in time

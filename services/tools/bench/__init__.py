@@ -13,7 +13,8 @@ and its printer:
   `calibration_noise`);
 - `fleet`: one lap of 1 to 8 robots in one world;
 - `ros2`: the ROS 2 bridge's added latency and losses;
-- `sim_tick`: the sim's own Python per tick beside PyBullet's step, in one process.
+- `sim_tick`: the sim's own Python per tick beside PyBullet's step, in one process;
+- `hosts`: laps across three emulated hosts against delay and loss (as root).
 
 Every flag is checked before the first run; `--only SECTION` runs some; each section's
 figures are written to bench.json as it finishes, so a late failure loses nothing. Not
@@ -32,6 +33,7 @@ from services.tools.bench import (
     calibration_noise,
     consistency,
     fleet,
+    hosts,
     messaging,
     odometry,
     overhead,
@@ -42,6 +44,7 @@ from services.tools.bench import (
 from services.tools.bench.calibration_noise import CalibrationNoise
 from services.tools.bench.consistency import Consistency
 from services.tools.bench.fleet import FleetRun
+from services.tools.bench.hosts import Hosts
 from services.tools.bench.meshes import Machine, machine
 from services.tools.bench.messaging import Messaging
 from services.tools.bench.odometry import OdometryAccuracy
@@ -54,7 +57,7 @@ from shared.core.goal_executor import CLOSED_LOOP, OPEN_LOOP
 from shared.mesh.node import ConfigError
 
 SECTIONS = ("messaging", "overhead", "placement", "odometry", "secure", "calibration_noise", "consistency", "fleet",
-            "ros2", "sim_tick")
+            "ros2", "sim_tick", "hosts")
 
 
 class BenchResults(msgspec.Struct, omit_defaults=True):
@@ -72,6 +75,7 @@ class BenchResults(msgspec.Struct, omit_defaults=True):
     fleet: list[FleetRun] | None = None
     ros2: Ros2Bridge | None = None
     sim_tick: SimTick | None = None
+    hosts: Hosts | None = None
 
 
 class Plan(msgspec.Struct, frozen=True):
@@ -214,6 +218,11 @@ def _sim_tick(plan: Plan, results: BenchResults) -> None:
     sim_tick.print_sim_tick(results.sim_tick)
 
 
+def _hosts(plan: Plan, results: BenchResults) -> None:
+    results.hosts = hosts.measure()
+    hosts.print_hosts(results.hosts)
+
+
 def run(args: argparse.Namespace) -> int:
     plan = plan_from(args)
     results = BenchResults(machine=machine())
@@ -224,7 +233,7 @@ def run(args: argparse.Namespace) -> int:
     sections = {"messaging": _messaging, "overhead": _overhead, "placement": _placement, "odometry": _odometry,
                 "secure": _secure, "calibration_noise": _calibration_noise,
                 "consistency": lambda p, r: _consistency(p, r, keep), "fleet": _fleet, "ros2": _ros2,
-                "sim_tick": _sim_tick}
+                "sim_tick": _sim_tick, "hosts": _hosts}
     print(f"machine: {results.machine.cpu}, {results.machine.cores} cores", flush=True)
     for name in plan.sections:
         sections[name](plan, results)
