@@ -5,6 +5,8 @@ markers and both recorders on c (services/tools/hosts_lap.py). As root."""
 
 from __future__ import annotations
 
+import os
+import signal
 import subprocess
 import sys
 import time
@@ -16,6 +18,7 @@ import pytest
 from services.tools.emulated_hosts import EmulatedHosts, unavailable_reason
 from services.tools.hosts_lap import HOSTS, HostLap, lap_across_hosts, wait_for_markers
 from services.tools.hosts_lap import final_poses as poses
+from tests.test_viewer import WINDOW, _vulkan_software_driver, check_course_view
 
 pytestmark = [pytest.mark.integration, pytest.mark.xdist_group("hosts")]
 
@@ -130,3 +133,49 @@ def test_a_secure_mesh_across_hosts_whose_certificates_name_the_hub(hosts: Emula
     assert poses(lap.summary) == poses(plain.summary)
     print(f"open loop, one lap across 3 hosts at 2 ms + 1 % loss: secure {lap.wall_s:.1f} s, "
           f"plain {plain.wall_s:.1f} s")
+
+
+VIEWER_PORT = 9877
+SCREENSHOT = """
+import sys, time
+from rerun.experimental import ViewerClient
+deadline = time.monotonic() + 60
+while True:
+    try:
+        client = ViewerClient.connect(sys.argv[1])
+        client.get_location()
+        break
+    except Exception:
+        if time.monotonic() > deadline:
+            raise
+        time.sleep(0.5)
+time.sleep(float(sys.argv[3]))  # the recording streams in
+client.save_screenshot(sys.argv[2])
+"""
+
+
+@pytest.mark.skipif(not _vulkan_software_driver(), reason="needs mesa-vulkan-drivers (`.ci/run` installs it)")
+def test_the_live_run_opens_in_a_viewer_on_another_host(hosts: EmulatedHosts, tmp_path: Path, link_reset: None):
+    """The recorder on c serves the recording as it is written (`--serve`); a Rerun viewer on
+    b connects to it across the network (`rerun --connect rerun+http://<c>:9876/proxy`) and
+    shows the truth and the estimate along the whole course."""
+    hosts.set_link(delay_ms=2)
+    png = tmp_path / "from-b.png"
+
+    def look_from_b(emulated: EmulatedHosts) -> None:
+        viewer = emulated.run("b", [sys.executable, "-m", "rerun", "--headless", "--port", str(VIEWER_PORT),
+                                    "--window-size", "x".join(map(str, WINDOW)), "--connect",
+                                    f"rerun+http://{emulated.address('c')}:9876/proxy"], tmp_path / "viewer.log")
+        try:
+            shot = subprocess.run(["ip", "netns", "exec", emulated.namespace("b"), sys.executable, "-c", SCREENSHOT,
+                                   f"rerun+http://127.0.0.1:{VIEWER_PORT}/proxy", str(png), "5"],
+                                  capture_output=True, text=True, timeout=120)
+            assert shot.returncode == 0, shot.stderr[-2000:]
+        finally:
+            os.killpg(viewer.pid, signal.SIGTERM)
+            viewer.wait(timeout=20)
+
+    lap = lap_across_hosts(hosts, tmp_path / "watched", mode="open-loop", recorder_args=("--serve",),
+                           after=look_from_b)
+    assert_whole(lap)
+    check_course_view(png)

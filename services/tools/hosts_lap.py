@@ -61,11 +61,14 @@ class HostLap:
 def lap_across_hosts(hosts: EmulatedHosts, run_dir: Path, *, mode: str = "closed-loop", laps: int = 1,
                      secure: Path | None = None, client: bool = False, by_up: bool = False, router: bool = False,
                      during: Callable[[EmulatedHosts, Path], None] | None = None,
+                     after: Callable[[EmulatedHosts], None] | None = None, recorder_args: tuple[str, ...] = (),
                      timeout: float = 240.0) -> HostLap:
     """One mission across `hosts` (placed as PLACEMENT); see the module docstring.
     `client` starts every service but the sim as a client of the sim's router; `by_up`
     starts each host's share with `wheelmesh up --only ...` (`router`: with a router of
-    its own on b and c) instead of one command per service."""
+    its own on b and c) instead of one command per service. `after(hosts)` runs once the
+    mission has ended, before the services stop (a viewer's look at the recorder's last
+    state); `recorder_args` go to the Rerun recorder (e.g. `--serve`)."""
     run_dir.mkdir(parents=True, exist_ok=True)
     scheme = "tls" if secure else "tcp"
     hub = f"{scheme}/{hosts.address(PLACEMENT['sim'])}:{PORT}"
@@ -76,7 +79,7 @@ def lap_across_hosts(hosts: EmulatedHosts, run_dir: Path, *, mode: str = "closed
         outputs = {"markers": run_dir / "c" / "markers.jsonl", "rrd": run_dir / "c" / "mission.rrd",
                    "mcap": run_dir / "c" / "mission.mcap"}
     else:
-        processes = _start_services(hosts, run_dir, hub, mesh, joined, mode)
+        processes = _start_services(hosts, run_dir, hub, mesh, joined, mode, recorder_args)
         outputs = {"markers": run_dir / "markers.jsonl", "rrd": run_dir / "mission.rrd",
                    "mcap": run_dir / "mission.mcap"}
     mission = None
@@ -92,19 +95,21 @@ def lap_across_hosts(hosts: EmulatedHosts, run_dir: Path, *, mode: str = "closed
         except subprocess.TimeoutExpired:
             status = None
         wall_s = time.monotonic() - started
+        if after is not None:
+            after(hosts)
     finally:
         service_status = _stop([mission, *processes.values()], list(processes))
     return HostLap(status=status, wall_s=wall_s, run_dir=run_dir, service_status=service_status, outputs=outputs)
 
 
 def _start_services(hosts: EmulatedHosts, run_dir: Path, hub: str, mesh: list[str], joined: list[str],
-                    mode: str) -> dict[str, subprocess.Popen]:
+                    mode: str, recorder_args: tuple[str, ...]) -> dict[str, subprocess.Popen]:
     argv = {
         "sim": ["sim", *mesh, "--listen", hub, "--lockstep", "--realtime-factor", "0"],
         "odometry": ["odometry", *joined, "--checkpoint", str(run_dir / "odometry.checkpoint")],
         "controller": ["controller", *joined, "--mode", mode],
         "markers": ["markers", *joined, "--file", str(run_dir / "markers.jsonl")],
-        "recorder": ["recorder", *joined, "--save", str(run_dir / "mission.rrd"), "--no-png"],
+        "recorder": ["recorder", *joined, "--save", str(run_dir / "mission.rrd"), "--no-png", *recorder_args],
         "record": ["record", *joined, "--output", str(run_dir / "mission.mcap")],
     }
     return {name: hosts.start(PLACEMENT[name], command, run_dir / f"{name}.log") for name, command in argv.items()}
