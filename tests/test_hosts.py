@@ -18,6 +18,9 @@ import pytest
 from services.tools.emulated_hosts import EmulatedHosts, unavailable_reason
 from services.tools.hosts_lap import HOSTS, HostLap, lap_across_hosts, wait_for_markers
 from services.tools.hosts_lap import final_poses as poses
+from shared.contract.mcap_format import read_log
+from shared.contract.messages import StateBatch
+from tests.recordings import stamps_of
 from tests.test_viewer import WINDOW, _vulkan_software_driver, check_course_view
 
 pytestmark = [pytest.mark.integration, pytest.mark.xdist_group("hosts")]
@@ -69,20 +72,41 @@ def test_default_flags_across_hosts_with_delay_and_loss_give_the_uncut_poses_to_
     print(f"closed loop, one lap across 3 hosts: {uncut.wall_s:.1f} s at 0 ms, {lap.wall_s:.1f} s at 5 ms + 1 % loss")
 
 
-@pytest.mark.parametrize("cut_s", [1.0, 3.0, 5.0])
+def recorded_ticks(lap: HostLap) -> tuple[list[int], list[int]]:
+    """The ticks of the sim's state in the MCAP recording and of the robot in the .rrd."""
+    mcap = {tick for _t, _s, batch in read_log(lap.outputs["mcap"], {"state": StateBatch}) for tick in batch.tick}
+    rrd = set(stamps_of(lap.outputs["rrd"], "/world/robot", "tick"))
+    return sorted(mcap), sorted(rrd)
+
+
+def assert_contiguous(ticks: list[int], what: str) -> None:
+    assert ticks and ticks == list(range(ticks[0], ticks[-1] + 1)), \
+        f"{what}: {ticks[-1] - ticks[0] + 1 - len(ticks)} tick(s) missing"
+
+
+@pytest.mark.parametrize(("host", "kind", "cut_s"), [("b", "both ways", 1.0), ("b", "both ways", 3.0),
+                                                    ("b", "both ways", 5.0), ("b", "one way", 3.0),
+                                                    ("c", "both ways", 5.0)])
 def test_a_silent_cut_of_a_host_mid_lap_loses_nothing_the_mesh_still_holds(
-        hosts: EmulatedHosts, uncut: HostLap, tmp_path: Path, link_reset: None, cut_s: float):
-    def cut_b(emulated: EmulatedHosts, markers: Path) -> None:
+        hosts: EmulatedHosts, uncut: HostLap, tmp_path: Path, link_reset: None, host: str, kind: str, cut_s: float):
+    """b holds the odometry and the controller, c the markers and both recorders; a one-way
+    cut drops only what b sends."""
+    def cut(emulated: EmulatedHosts, markers: Path) -> None:
         wait_for_markers(markers, 2)  # the lap's first drive is under way
-        emulated.set_link(cut=["b"])  # packets dropped, links up: a Wi-Fi drop
+        emulated.set_link(**({"cut": [host]} if kind == "both ways" else {"cut_from": [host]}))  # links stay up
         time.sleep(cut_s)
         emulated.set_link()
 
-    lap = lap_across_hosts(hosts, tmp_path / "cut", during=cut_b)
+    lap = lap_across_hosts(hosts, tmp_path / "cut", during=cut)
     assert_whole(lap)
     assert poses(lap.summary) == poses(uncut.summary), lap.log("odometry")[-3000:]
     assert "lost for good" not in lap.log("odometry") + lap.log("controller")
-    print(f"b cut silently for {cut_s:g} s mid-lap: {lap.wall_s:.1f} s against {uncut.wall_s:.1f} s, same poses")
+    mcap, rrd = recorded_ticks(lap)
+    assert_contiguous(mcap, "the MCAP recording")
+    assert_contiguous(rrd, "the Rerun recording")
+    assert rrd[0] == mcap[0] and rrd[-1] == mcap[-1]
+    print(f"{host} cut silently {kind} for {cut_s:g} s mid-lap: {lap.wall_s:.1f} s against {uncut.wall_s:.1f} s, "
+          f"same poses, ticks {mcap[0]}-{mcap[-1]} recorded whole")
 
 
 def test_hosts_that_cannot_reach_each_other_are_named_within_seconds_and_clients_get_through(

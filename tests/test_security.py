@@ -218,3 +218,27 @@ def _moved(command, truths: queue.SimpleQueue, first: GroundTruth) -> GroundTrut
     command.put(WheelCommand(left=3.0, right=3.0))
     newest = _newest(truths)
     return newest if newest is not None and newest.x > first.x + 0.01 else None
+
+
+def test_a_cut_or_foreign_secret_of_a_client_role_is_refused_at_once_naming_the_file(secrets: Path, tmp_path: Path):
+    """A client connects lazily, so a cut key used to wait out the 30 s connect timeout and
+    then say "Unable to connect ... Timeout!"; every secret a role holds is read first."""
+    other = tmp_path / "other"
+    assert secure_init(other).returncode == 0
+    cut, foreign = tmp_path / "cut", tmp_path / "foreign"
+    for directory in (cut, foreign):
+        directory.mkdir()
+        for path in secrets.iterdir():
+            (directory / path.name).write_bytes(path.read_bytes())
+    key = (cut / "odometry.key").read_bytes()
+    (cut / "odometry.key").write_bytes(key[: len(key) // 2])
+    (foreign / "odometry.pem").write_bytes((other / "odometry.pem").read_bytes())
+    (foreign / "odometry.key").write_bytes((other / "odometry.key").read_bytes())
+    for directory, words in ((cut, "odometry.key is not a PEM private key"),
+                             (foreign, "odometry.pem was not issued by its ca.pem")):
+        started = time.monotonic()
+        odometry = subprocess.run([sys.executable, "-m", "services.cli", "odometry", "--secure", str(directory),
+                                   "--connect", f"tls/127.0.0.1:{free_port()}"], cwd=REPO, capture_output=True,
+                                  text=True, timeout=60)
+        assert odometry.returncode == 2 and words in odometry.stderr, odometry.stderr
+        assert odometry.stderr.count("\n") == 1 and time.monotonic() - started < 10

@@ -211,6 +211,33 @@ def test_the_sim_never_steps_past_a_promise(mesh: LocalMesh):
     assert max(ticks) == 251 and sorted(set(ticks)) == list(range(252))  # every tick once, in batches
 
 
+def worst_second(samples: list[tuple[float, int]]) -> float:
+    """The most sim time (s) in any one wall second of (wall s, stamp ns) samples."""
+    worst, j = 0.0, 0
+    for i, (wall, stamp) in enumerate(samples):
+        j = max(j, i)
+        while j + 1 < len(samples) and samples[j + 1][0] <= wall + 1.0:
+            j += 1
+        worst = max(worst, (samples[j][1] - stamp) * 1e-9)
+    return worst
+
+
+def test_the_realtime_factor_bounds_every_second_after_a_hold(mesh: LocalMesh):
+    """A lockstep sim at x5 held 3 s (no participant yet) runs no second above x5 once
+    time runs, where it used to race the held seconds back (15 sim s in the first)."""
+    mesh.start_sim("--realtime-factor", "5")
+    mesh.bus.request_when_answering(mesh.keys.sim_info, None, SimInfo, timeout=30)
+    samples: list[tuple[float, int]] = []
+    mesh.bus.subscribe(mesh.keys.clock, Clock, lambda clock: samples.append((time.monotonic(), clock.stamp_ns)))
+    time.sleep(3.0)  # held: nobody to wait for
+    mesh.let_time_run()
+    wait_for(lambda: samples and samples[-1][0] - samples[0][0] > 4.0, timeout=30, what="4 s of paced time")
+    moving = [sample for sample in samples if sample[1] > samples[0][1]]
+    worst = worst_second(moving)
+    assert worst <= 5 * 1.1, f"{worst:.2f} sim s in one wall second at x5"
+    assert worst >= 5 * 0.8, worst  # and it does run at the factor
+
+
 def test_bench_flags_that_cannot_give_a_figure_stop_it_before_any_run():
     """A spread of one calibration was a statistics.StatisticsError after ten minutes of
     runs; now it is one line before the first."""

@@ -26,9 +26,12 @@ import os
 import socket
 import threading
 import time
+from collections.abc import Callable
 
 import zenoh
 from cryptography import x509
+from cryptography.exceptions import InvalidSignature
+from cryptography.hazmat.primitives import serialization
 
 from shared.mesh.access_control import ROLES, access_control
 from shared.mesh.reach import watch_reach
@@ -230,15 +233,44 @@ def _secure_config(secrets: str, role: str | None, *, mode: str | None, connect:
         if not os.path.isfile(path):
             raise ZenohConfigError(f"--secure {secrets}: {os.path.basename(path)} is missing "
                                    f"(create the secrets with `wheelmesh secure init {secrets}`)")
+    certificate = _check_secrets(settings, secrets)
     for endpoint in settings.get("connect/endpoints", []):
-        _check_named(endpoint, str(settings["transport/link/tls/connect_certificate"]), secrets)
+        _check_named(endpoint, certificate, secrets)
     config = zenoh.Config()
     for key, value in settings.items():
         _insert(config, key, value)
     return config
 
 
-def _check_named(endpoint: str, certificate_path: str, secrets: str) -> None:
+def _check_secrets(settings: dict[str, object], secrets: str) -> x509.Certificate:
+    """Every secret this session will present, read before it connects: a cut or foreign
+    key would otherwise surface as a connect timeout that names no file. The role's
+    certificate, checked against its key and the CA."""
+    def read(path: str, what: str, load: Callable[[bytes], object]) -> object:
+        try:
+            with open(path, "rb") as file:
+                return load(file.read())
+        except (ValueError, TypeError, OSError) as exc:
+            raise ZenohConfigError(f"--secure {secrets}: {os.path.basename(path)} is not {what} ({exc}); make the "
+                                   f"secrets again with `wheelmesh secure init`") from exc
+
+    tls = "transport/link/tls/"
+    authority = read(str(settings[tls + "root_ca_certificate"]), "a PEM certificate", x509.load_pem_x509_certificate)
+    certificate = read(str(settings[tls + "connect_certificate"]), "a PEM certificate", x509.load_pem_x509_certificate)
+    key = read(str(settings[tls + "connect_private_key"]), "a PEM private key",
+               lambda data: serialization.load_pem_private_key(data, password=None))
+    name = os.path.basename(str(settings[tls + "connect_certificate"]))
+    if key.public_key().public_numbers() != certificate.public_key().public_numbers():
+        raise ZenohConfigError(f"--secure {secrets}: {os.path.basename(str(settings[tls + 'connect_private_key']))} "
+                               f"is not the key of {name}")
+    try:
+        certificate.verify_directly_issued_by(authority)
+    except (ValueError, TypeError, InvalidSignature) as exc:
+        raise ZenohConfigError(f"--secure {secrets}: {name} was not issued by its {CA_CERTIFICATE}") from exc
+    return certificate
+
+
+def _check_named(endpoint: str, certificate: x509.Certificate, secrets: str) -> None:
     """The hub's certificate must name the host a client connects to, or TLS refuses the
     link (after the client's whole connect timeout, in words that do not say why). Every
     role's certificate names the same hosts (`wheelmesh secure init --host`): this
@@ -246,13 +278,10 @@ def _check_named(endpoint: str, certificate_path: str, secrets: str) -> None:
     host = _endpoint_host(endpoint)
     if host is None:
         return
-    with open(certificate_path, "rb") as file:
-        try:
-            certificate = x509.load_pem_x509_certificate(file.read())
-            names = certificate.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
-        except (ValueError, x509.ExtensionNotFound) as exc:
-            raise ZenohConfigError(f"--secure {secrets}: {os.path.basename(certificate_path)} is not a certificate "
-                                   f"with host names ({exc})") from exc
+    try:
+        names = certificate.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    except x509.ExtensionNotFound as exc:
+        raise ZenohConfigError(f"--secure {secrets}: its certificates name no host ({exc})") from exc
     named = [str(n) for n in names.get_values_for_type(x509.DNSName)]
     named += [str(n) for n in names.get_values_for_type(x509.IPAddress)]
     with contextlib.suppress(ValueError):  # an address in its canonical form, as the names list it

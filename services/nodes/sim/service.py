@@ -70,6 +70,10 @@ from shared.mesh.node import ConfigError, Node
 from shared.mesh.placement import pin_this_thread_alone
 
 COMMAND_STAMP_WINDOW_NS = 10_000_000_000  # a cmd/wheels stamp must be within 10 s of sim time
+# Wall s the sim may fall behind its real-time factor and catch up: more (a hold, a slow
+# patch), and the pace counts again from the tick it is at. A second then holds at most
+# (1 + this) x the factor of sim time.
+PACE_SLACK_S = 0.05
 REPEAT_TICK_AFTER_S = 1.0  # wall s a lockstep tick waits before it is published again
 DEFAULT_BATCH_TICKS = 30  # see the README's Performance section for the measurement
 log = logging.getLogger("wheelmesh.sim")
@@ -279,7 +283,7 @@ class Simulator(Node):
         self.log.info("running: %g Hz physics, %g Hz control, %s, batches of up to %d ticks; robots %s",
                       p.physics_hz, p.control_hz, p.describe(), p.batch_ticks,
                       ", ".join(robot.name for robot in self.robots))
-        wall_start = time.monotonic()
+        pace_wall, pace_stamp = time.monotonic(), self.stamp_ns  # where the pace counts from
         self.flush()
         self.reads.start()
         if self.stepping_core is not None:  # after every thread of ours has started: they stay off it
@@ -288,8 +292,13 @@ class Simulator(Node):
             if p.lockstep:
                 self._wait_for_participants()
             if p.realtime_factor > 0:  # in lockstep: an upper bound on the pace
-                due = wall_start + self.stamp_ns * 1e-9 / p.realtime_factor
-                if due > time.monotonic():
+                due = pace_wall + (self.stamp_ns - pace_stamp) * 1e-9 / p.realtime_factor
+                now = time.monotonic()
+                if now - due > PACE_SLACK_S:
+                    # Behind (held by a participant, paused, a slow host): the pace counts
+                    # again from here, so no second after a hold runs above the factor.
+                    pace_wall, pace_stamp, due = now - PACE_SLACK_S, self.stamp_ns, now - PACE_SLACK_S
+                if due > now:
                     self.flush()  # nobody waits for a tick in an unsent batch
                 self.handle_until(due)
             elif not p.lockstep:
