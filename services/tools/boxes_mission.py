@@ -18,6 +18,7 @@ import argparse
 import math
 import sys
 import time
+import uuid
 from dataclasses import dataclass
 
 import msgspec
@@ -142,8 +143,9 @@ class BoxesMission:
     def place(self, plan: MissionPlan, now_ns: int, *, fresh_world: bool) -> int:
         """Held: the robot at its start (in a fresh world: every robot at its start, every
         encoder at zero); the stamp everything counts from."""
+        # One id for every attempt: a reset whose reply came late is applied once.
         reset = self._request(self.keys.sim_reset, ResetRequest(x=self.start.x, y=self.start.y, theta=self.start.theta,
-                                                                fresh_physics=fresh_world),
+                                                                fresh_physics=fresh_world, request_id=uuid.uuid4().hex),
                               ResetReply, plan.ready_timeout_s)
         # Everything counts from the tick the new world started at: the sim may have
         # stepped a few ticks before it saw the hold (a busy sim at 100x real time).

@@ -297,6 +297,10 @@ class ResetRequest(Message):
     # odometry only: the reset applies from the first sample stamped after this (a
     # sample of this instant or before, arriving later, is ignored); None: at once
     after_stamp_ns: StampNs | None = None
+    # sim only: a retry of a reset whose reply came late carries the same id, and the sim
+    # applies it once (a fresh world built twice would undo the placing of the robots
+    # reset in between); "" for a reset applied each time it is asked
+    request_id: Name = ""
 
 
 WORLD_LIMIT_M = 50.0  # |x|, |y| of a pose the robot or its odometry may be reset to

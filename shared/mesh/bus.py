@@ -39,6 +39,7 @@ log = logging.getLogger("wheelmesh.bus")
 
 M = TypeVar("M", bound=Message)
 MAX_PAYLOAD_BYTES = 4 * 1024 * 1024  # the largest batch (10,000 rows) is about 1.2 MB
+MAX_ATTEMPT_GROWTH = 4  # request_when_answering waits up to 4x its first attempt's timeout for a reply
 STOP_POLL_S = 0.05  # wall s between looks at the stop event while a wait is blocked
 _encoder = msgspec.msgpack.Encoder()
 
@@ -49,6 +50,12 @@ def encode(message: Message) -> bytes:
 
 class RequestError(RuntimeError):
     """A query got an error reply, no reply, or a reply that does not decode."""
+
+
+class NoReply(RequestError):
+    """No reply within the query's timeout: nobody answered, or the answer came too late
+    (Zenoh then gives an error reply of its own, `Timeout`). Safe to ask again for a
+    request that is safe to repeat."""
 
 
 _NO_MORE_REPLIES = object()
@@ -389,8 +396,10 @@ class Bus:
                     return msgspec.msgpack.decode(reply.ok.payload.to_bytes(), type=reply_type)
                 except (msgspec.DecodeError, msgspec.ValidationError) as exc:
                     raise RequestError(f"{key}: reply is not a {reply_type.__name__}: {exc}") from exc
+            if _is_late(reply.err):
+                raise NoReply(_late_text(key, timeout))
             raise RequestError(f"{key}: {_error_text(reply.err.payload.to_bytes())}")
-        raise RequestError(f"{key}: no reply within {timeout:g} s (is the service running?{reach.hint()})")
+        raise NoReply(_no_reply_text(key, timeout))
 
     def request_all(self, key: str, request: Message | None, reply_type: type[M], *,
                     timeout: float = 2.0) -> list[M]:
@@ -440,7 +449,9 @@ class Bus:
                 return
             answered.set()
             if reply.ok is None:
-                inbox.put(Answer(tag, error=f"{key}: {_error_text(reply.err.payload.to_bytes())}"))
+                late = _is_late(reply.err)
+                inbox.put(Answer(tag, error=_late_text(key, timeout) if late else
+                                 f"{key}: {_error_text(reply.err.payload.to_bytes())}"))
                 return
             try:
                 inbox.put(Answer(tag, message=msgspec.msgpack.decode(reply.ok.payload.to_bytes(), type=reply_type)))
@@ -449,8 +460,7 @@ class Bus:
 
         def on_done() -> None:
             if not answered.is_set():
-                inbox.put(Answer(tag, error=f"{key}: no reply within {timeout:g} s (is the service running?"
-                                               f"{reach.hint()})"))
+                inbox.put(Answer(tag, error=_no_reply_text(key, timeout)))
 
         payload = encode(request) if request is not None else None
         self.session.get(key, zenoh.handlers.Callback(on_reply, on_done), payload=payload,
@@ -461,20 +471,27 @@ class Bus:
         self, key: str, request: Message | None, reply_type: type[M], *, timeout: float,
         alive: Callable[[], None] = lambda: None, attempt_timeout: float = 2.0,
     ) -> M:
-        """`request()`, asked again while nobody answers (a service still starting has no
-        queryable yet); each attempt waits `attempt_timeout` for its reply. An error reply
-        raises at once; `alive()` may raise to give up early (e.g. a service process that
-        died); RequestError after `timeout` wall seconds without an answer, Interrupted
-        when `stop` is set."""
+        """`request()`, asked again while nobody answers in time (a service still starting
+        has no queryable yet; a loaded one answers after the attempt's timeout), so only for
+        a request that is safe to repeat; the first attempt waits `attempt_timeout` for its
+        reply, each next one twice as long as the last, up to 4x. An error reply raises at
+        once; `alive()` may raise to give up early (e.g. a service process that died);
+        NoReply after `timeout` wall seconds without an answer, Interrupted when `stop` is
+        set."""
         deadline = time.monotonic() + timeout
+        attempt = attempt_timeout
         while True:
             alive()
             try:
-                return self.request(key, request, reply_type, timeout=min(attempt_timeout, timeout))
-            except RequestError as exc:
+                left = max(deadline - time.monotonic(), 0.1)
+                return self.request(key, request, reply_type, timeout=min(attempt, left))
+            except NoReply:
                 # No answer while this host cannot reach some peers: say so now, not at the deadline.
-                if "no reply" not in str(exc) or time.monotonic() > deadline or reach.hint():
+                if time.monotonic() > deadline or reach.hint():
                     raise
+                # A slow answer (a loaded service, a long link) is waited for longer each
+                # time rather than asked for again and again, which loads it more.
+                attempt = min(attempt * 2, attempt_timeout * MAX_ATTEMPT_GROWTH)
             if self.stop.wait(0.1):
                 raise Interrupted(f"{key}: stopped while waiting for the service to answer")
 
@@ -539,6 +556,20 @@ class TypedPublisher:
         payload = _encoder.encode(message)
         self._publisher.put(payload)
         return payload
+
+
+def _is_late(error: zenoh.ReplyError) -> bool:
+    """Zenoh's own error reply for a query whose timeout passed before its queryable
+    answered (ours are msgpack ErrorReply)."""
+    return error.encoding != MSGPACK and error.payload.to_bytes() == b"Timeout"
+
+
+def _no_reply_text(key: str, timeout: float) -> str:
+    return f"{key}: no reply within {timeout:g} s (is the service running?{reach.hint()})"
+
+
+def _late_text(key: str, timeout: float) -> str:
+    return f"{key}: no reply within {timeout:g} s (the service did not answer in time{reach.hint()})"
 
 
 def _error_text(payload: bytes) -> str:

@@ -35,6 +35,7 @@ import logging
 import math
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -77,6 +78,7 @@ PACE_SLACK_S = 0.05
 REPEAT_TICK_AFTER_S = 1.0  # wall s a lockstep tick waits before it is published again
 DEFAULT_BATCH_TICKS = 30  # see the README's Performance section for the measurement
 log = logging.getLogger("wheelmesh.sim")
+RESETS_REMEMBERED = 256  # request ids of applied resets kept to answer a retry (a fleet of 16 asks 16 a mission)
 MAX_EARLY_PROMISES = 64  # promises kept for participants whose token has not come (a flood of names is cut here)
 
 
@@ -243,6 +245,9 @@ class Simulator(Node):
         self.woken_followers: set[str] = set()
         self.pausing: set[str] = set()  # participants holding time still on purpose (Horizon.paused)
         self.dropped: set[str] = set()  # participants that left a tick unanswered too long; a promise readmits them
+        # The replies of the resets applied lately, by request id: a retry (its first reply
+        # came too late) is answered, not applied again.
+        self.resets_applied: OrderedDict[str, ResetReply] = OrderedDict()
         realism = realism or Realism()
         self.robots: list[SimRobot] = []
         for index, (robot_keys, body) in enumerate(zip(fleet, self.physics.robots, strict=True)):
@@ -596,6 +601,18 @@ class Simulator(Node):
     def _reset(self, robot: SimRobot, request: ResetRequest) -> ResetReply:
         if problem := reset_pose_problem(request):
             raise BadRequest(problem)
+        applied = self.resets_applied.get(request.request_id) if request.request_id else None
+        if applied is not None:
+            self.log.info("robot %s: reset %s asked again, applied once", robot.name, request.request_id)
+            return applied
+        reply = self._apply_reset(robot, request)
+        if request.request_id:
+            self.resets_applied[request.request_id] = reply
+            while len(self.resets_applied) > RESETS_REMEMBERED:
+                self.resets_applied.popitem(last=False)
+        return reply
+
+    def _apply_reset(self, robot: SimRobot, request: ResetRequest) -> ResetReply:
         if request.fresh_physics:
             # A new PyBullet world: no solver warm start or contact cache carries over,
             # so what follows is the same whatever ran before (deterministic missions).
