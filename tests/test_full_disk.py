@@ -6,10 +6,12 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -101,8 +103,35 @@ def test_markers_and_a_mission_on_a_full_disk_drive_on_and_name_it(mesh: LocalMe
     assert markers.proc.poll() is None and (small_disk / "markers.jsonl").read_bytes() == b""
     assert recorder.proc.poll() is None and "repaired" in recorder.output, recorder.output[-2000:]
     assert recorder.stop(signal.SIGINT) == 0, recorder.output[-2000:]
-    assert "Traceback" not in recorder.output
+    # Its own lines only: none of the SDK's warnings of a stream without its file.
+    assert all(line.startswith("ERROR wheelmesh.recorder: ") for line in not_info(recorder.output)), recorder.output
     assert verify(small_disk / "mission.rrd").returncode == 0  # what was whole, and a footer
+
+
+def not_info(output: str) -> list[str]:
+    """A service's lines that are not its own INFO lines, its time stamps taken off: its
+    errors, warnings (the SDK's among them) and any traceback."""
+    lines = (re.sub(r"^\d{4}-\d\d-\d\d [\d:,]+ ", "", line) for line in output.splitlines())
+    return [line for line in lines if not line.startswith("INFO ")]
+
+
+def test_a_recorder_started_on_a_full_disk_says_so_in_one_line_and_runs_on(mesh: LocalMesh, small_disk: Path):
+    """It was a 20-line traceback from the SDK's first write (`set_sinks`); now one line,
+    and the recorder runs on (as `record` does: `up` would restart it into the same disk),
+    with no picture to fail on that disk too."""
+    mesh.start_sim()
+    mesh.wait_until_answering("sim")
+    fill(small_disk / "filler")
+    recorder = mesh.start("recorder", "--save", str(small_disk / "mission.rrd"))
+    mesh.wait_until_answering("recorder")
+    mesh.let_time_run()
+    time.sleep(1.0)
+    assert recorder.alive()
+    assert recorder.stop(signal.SIGINT) == 0
+    path = small_disk / "mission.rrd"
+    assert not_info(recorder.output) == [f"ERROR wheelmesh.recorder: cannot write the recording {path} (disk full: "
+                                         "0 kB left): nothing is recorded to it; the mesh goes on"], recorder.output
+    assert not path.exists() and not path.with_suffix(".png").exists()
 
 
 def test_replay_and_calibrate_read_a_cut_recording_up_to_its_last_whole_chunk(mesh: LocalMesh, tmp_path: Path):

@@ -6,6 +6,7 @@ markers and both recorders on c (services/tools/hosts_lap.py). As root."""
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -72,16 +73,23 @@ def test_default_flags_across_hosts_with_delay_and_loss_give_the_uncut_poses_to_
     print(f"closed loop, one lap across 3 hosts: {uncut.wall_s:.1f} s at 0 ms, {lap.wall_s:.1f} s at 5 ms + 1 % loss")
 
 
-def recorded_ticks(lap: HostLap) -> tuple[list[int], list[int]]:
-    """The ticks of the sim's state in the MCAP recording and of the robot in the .rrd."""
-    mcap = {tick for _t, _s, batch in read_log(lap.outputs["mcap"], {"state": StateBatch}) for tick in batch.tick}
+def recorded_ticks(lap: HostLap) -> tuple[list[int], list[int], int]:
+    """The ticks of the sim's state in the MCAP recording and of the robot in the .rrd, and
+    the tick of the mission's final instant."""
+    stamps = {tick: stamp for _t, _s, batch in read_log(lap.outputs["mcap"], {"state": StateBatch})
+              for tick, stamp in zip(batch.tick, batch.stamp_ns, strict=True)}
     rrd = set(stamps_of(lap.outputs["rrd"], "/world/robot", "tick"))
-    return sorted(mcap), sorted(rrd)
+    final_ns = lap.summary["final"]["stamp_ns"]
+    return sorted(stamps), sorted(rrd), max(tick for tick, stamp in stamps.items() if stamp <= final_ns)
 
 
-def assert_contiguous(ticks: list[int], what: str) -> None:
-    assert ticks and ticks == list(range(ticks[0], ticks[-1] + 1)), \
-        f"{what}: {ticks[-1] - ticks[0] + 1 - len(ticks)} tick(s) missing"
+def holes(ticks: list[int]) -> int:
+    return ticks[-1] - ticks[0] + 1 - len(ticks)
+
+
+def counted_as_missed(log: str) -> int:
+    """The state ticks the MCAP recorder said never came (`... lost for good on state ticks`)."""
+    return sum(int(found) for found in re.findall(r"(\d+) lost for good on state ticks", log))
 
 
 @pytest.mark.parametrize(("host", "kind", "cut_s"), [("b", "both ways", 1.0), ("b", "both ways", 3.0),
@@ -90,7 +98,8 @@ def assert_contiguous(ticks: list[int], what: str) -> None:
 def test_a_silent_cut_of_a_host_mid_lap_loses_nothing_the_mesh_still_holds(
         hosts: EmulatedHosts, uncut: HostLap, tmp_path: Path, link_reset: None, host: str, kind: str, cut_s: float):
     """b holds the odometry and the controller, c the markers and both recorders; a one-way
-    cut drops only what b sends."""
+    cut drops only what b sends. The Rerun recorder fetches what it missed from the sim's
+    history; the MCAP recorder records what came, and counts the ticks that did not."""
     def cut(emulated: EmulatedHosts, markers: Path) -> None:
         wait_for_markers(markers, 2)  # the lap's first drive is under way
         emulated.set_link(**({"cut": [host]} if kind == "both ways" else {"cut_from": [host]}))  # links stay up
@@ -101,12 +110,14 @@ def test_a_silent_cut_of_a_host_mid_lap_loses_nothing_the_mesh_still_holds(
     assert_whole(lap)
     assert poses(lap.summary) == poses(uncut.summary), lap.log("odometry")[-3000:]
     assert "lost for good" not in lap.log("odometry") + lap.log("controller")
-    mcap, rrd = recorded_ticks(lap)
-    assert_contiguous(mcap, "the MCAP recording")
-    assert_contiguous(rrd, "the Rerun recording")
-    assert rrd[0] == mcap[0] and rrd[-1] == mcap[-1]
+    mcap, rrd, final = recorded_ticks(lap)
+    assert rrd == list(range(0, rrd[-1] + 1)), f"the Rerun recording: {holes(rrd)} tick(s) missing"
+    assert mcap[0] == 0 and holes(mcap) == counted_as_missed(lap.log("record")), lap.log("record")[-2000:]
+    assert rrd[-1] >= final and mcap[-1] >= final  # the whole mission
+    if host == "b":  # the recorders' host was not cut
+        assert holes(mcap) == 0
     print(f"{host} cut silently {kind} for {cut_s:g} s mid-lap: {lap.wall_s:.1f} s against {uncut.wall_s:.1f} s, "
-          f"same poses, ticks {mcap[0]}-{mcap[-1]} recorded whole")
+          f"same poses, ticks 0-{final} recorded whole in the .rrd, {holes(mcap)} counted missing in the MCAP")
 
 
 def test_hosts_that_cannot_reach_each_other_are_named_within_seconds_and_clients_get_through(

@@ -11,6 +11,10 @@ index); after a SIGKILL the chunks written so far still read sequentially. A ful
 stops the writing with one line and the recorder goes on (counting what arrives, so
 that `up` does not restart it into the same full disk); what it wrote reads up to its
 last whole chunk. Replay it with `wheelmesh replay`.
+
+A recording is what arrived: ticks of the sim's state that never came (a link down, a
+host cut off) are not fetched, but counted as missed (`record/stats`) and logged with
+the sim times of the hole, so that no hole is silent.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ import msgspec
 
 from shared.contract.keys import Keys
 from shared.contract.mcap_format import McapLog, recorded_streams
+from shared.contract.messages import StateBatch
 from shared.mesh.bus import Bus, RawSample
 from shared.mesh.node import ConfigError, Node, ServiceContext, add_service_arguments, free_segment
 
@@ -76,6 +81,8 @@ class StreamRecorder(Node):
         self.path = path
         self.log_file = log_file  # None once the disk is full
         self.decoders = {key: msgspec.msgpack.Decoder(message_type) for key, message_type in streams.items()}
+        self.state_key = keys.state
+        self.last_state: tuple[int, int, int] | None = None  # (epoch, tick, stamp) of the newest state row come
         self.on(RawSample, self._on_sample)
         bus.subscribe_raw(keys.everything, self.inbox)
         self.serve_stats()
@@ -84,11 +91,23 @@ class StreamRecorder(Node):
     def _on_sample(self, sample: RawSample) -> None:
         decoder = self.decoders.get(sample.key)
         message = self.bus.decode(sample, decoder)  # counts every key, decodes the recorded ones
+        if isinstance(message, StateBatch) and sample.key == self.state_key:
+            self._count_hole(message)
         if message is not None and self.log_file is not None:
             try:
                 self.log_file.write(sample.key, message)
             except OSError as exc:
                 self._stop_writing(exc)
+
+    def _count_hole(self, batch: StateBatch) -> None:
+        """Ticks between the newest state row come and this batch's first never came."""
+        last = self.last_state
+        if last is not None and last[0] == batch.epoch and batch.tick[0] > last[1] + 1:
+            self.log.warning("the state of sim time %.3f to %.3f s never came (a link down?): not in the recording",
+                             last[2] * 1e-9, batch.stamp_ns[0] * 1e-9)
+            self.bus.count_missed("state ticks (not recorded)", batch.tick[0] - last[1] - 1)
+        if last is None or last[0] != batch.epoch or batch.tick[-1] > last[1]:
+            self.last_state = (batch.epoch, batch.tick[-1], batch.stamp_ns[-1])
 
     def _stop_writing(self, exc: OSError) -> None:
         self.log.error("cannot write %s (%s): recording stopped after %d messages; the file reads up to its last "

@@ -26,6 +26,8 @@ import argparse
 import logging
 import math
 import os
+import re
+import shutil
 import threading
 import time
 import uuid
@@ -72,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
     with ServiceContext(args, "recorder") as ctx:
         recorder = Recorder(ctx.bus, fleet, ctx.stop, args.save, serve=args.serve, viewer_url=args.connect_viewer)
         recorder.run()
-        if not args.no_png:
+        if not args.no_png and not recorder.file_stopped:  # a full disk said once is enough
             try:
                 recorder.write_png(recorder.segment.with_suffix(".png"))
             except OSError as exc:  # a full disk: the recording is what matters
@@ -84,6 +86,13 @@ def run(args: argparse.Namespace) -> int:
         logging.shutdown()
         os._exit(0)
     return 0
+
+
+def _os_reason(exc: RuntimeError) -> str:
+    """The OS's words in an SDK error ("Failed to encode LogMsg: Failed to write: No space
+    left on device (os error 28)" -> "No space left on device")."""
+    found = re.search(r"([^:]+) \(os error \d+\)", str(exc))
+    return found.group(1).strip() if found else str(exc)
 
 
 class Recorder(Node):
@@ -111,8 +120,9 @@ class Recorder(Node):
         if viewer_url is not None:
             self.viewer_sinks.append(rr.GrpcSink(viewer_url) if viewer_url else rr.GrpcSink())
         self.blueprint = blueprint(scenes)
-        self.rec.set_sinks(rr.FileSink(str(self.segment)), *self.viewer_sinks, default_blueprint=self.blueprint)
-        self.disk = DiskGuard(self.segment)
+        self.disk: DiskGuard | None = DiskGuard(self.segment)
+        self.file_stopped = False  # the file could not be written (a full disk): no picture either
+        self._open_the_file()
         names = ", ".join(k.robot for k in fleet)
         self.rec.send_recording_name(f"wheelmesh {names} {time.strftime('%Y-%m-%d %H:%M:%S')}")
         log_styles(self.rec, scenes)
@@ -141,7 +151,8 @@ class Recorder(Node):
         for k in fleet:
             bus.subscribe_raw(k.everything, self.inbox)
         self.serve_stats()
-        self.log.info("recording %s into %s", ", ".join(k.everything for k in fleet), self.segment)
+        if not self.file_stopped:
+            self.log.info("recording %s into %s", ", ".join(k.everything for k in fleet), self.segment)
 
     # -- the loop ----------------------------------------------------------------------------
 
@@ -172,6 +183,7 @@ class Recorder(Node):
         never return), so it is abandoned, and the process leaves without it (`run`)."""
         self.log.error("%s: the recording %s stops here; the mesh goes on", why, self.segment)
         self.disk = None
+        self.file_stopped = True
         failed = failed or DiskGuard.full(self.segment)
         if not failed:
             try:
@@ -191,17 +203,43 @@ class Recorder(Node):
             # (the SDK then says "Failed to end log stream" and returns).
             cut = DiskGuard.full(self.segment) and not verifies(self.segment)
         if failed or not self.viewer_sinks:
-            # A fresh stream: to the viewer (an abandoned stream's sinks cannot be changed),
-            # else disabled.
-            self.rec = self.recording.rec = rr.RecordingStream("wheelmesh", recording_id=self.run_id,
-                                                               default_enabled=bool(self.viewer_sinks))
-            self.rec.set_log_time_enabled(False)
-            if self.viewer_sinks:
-                self.rec.set_sinks(*self.viewer_sinks, default_blueprint=self.blueprint)
+            self.rec = self.recording.rec = self._fresh_stream()
         if cut:
             readable = repair_in_place(self.segment, self.run_id)
             self.log.error("%s repaired: %s", self.segment, "nothing of it was whole: left an empty recording"
                            if readable is None else f"{readable // 1024} kB readable up to its last whole message")
+
+    def _open_the_file(self) -> None:
+        """The file and the viewer as the stream's sinks; on a full disk, one line and the
+        viewer alone (the mesh goes on; `up` would restart a recorder that stopped into the
+        same disk). A disk with no room is not tried: the SDK's failed first write is a
+        traceback and a warning of its own."""
+        why = f"disk full: {shutil.disk_usage(self.segment.parent).free // 1024} kB left" \
+            if DiskGuard.full(self.segment) else None
+        if why is None:
+            try:
+                self.rec.set_sinks(rr.FileSink(str(self.segment)), *self.viewer_sinks,
+                                   default_blueprint=self.blueprint)
+                return
+            except RuntimeError as exc:  # its first write failed: the disk filled meanwhile
+                why = _os_reason(exc)
+                self.abandoned.append(self.rec)  # its file writer failed: never flushed or closed (_stop_the_file)
+                if self.segment.exists() and self.segment.stat().st_size == 0:
+                    self.segment.unlink()  # nothing of a recording in it
+        self.log.error("cannot write the recording %s (%s): nothing is recorded to it; the mesh goes on",
+                       self.segment, why)
+        self.disk = None
+        self.file_stopped = True
+        self.rec = self._fresh_stream()
+
+    def _fresh_stream(self) -> rr.RecordingStream:
+        """A stream without the file: to the viewer if one is connected (an abandoned
+        stream's sinks cannot be changed), else to the null device. Not a disabled stream,
+        which warns on every kind of call, nor one without sinks, which buffers in memory."""
+        stream = rr.RecordingStream("wheelmesh", recording_id=self.run_id)
+        stream.set_log_time_enabled(False)
+        stream.set_sinks(*(self.viewer_sinks or [rr.FileSink(os.devnull)]), default_blueprint=self.blueprint)
+        return stream
 
     def on_stop(self) -> None:
         self.handle_pending()
@@ -209,7 +247,7 @@ class Recorder(Node):
             track.follower.finish()
         self._flush(final=True)
         self._describe()
-        if not self.rec.is_enabled():  # stopped by a full disk, with no viewer
+        if self.file_stopped and not self.viewer_sinks:  # its line was said: nothing was finalised
             return
         try:
             self.rec.flush(timeout_sec=FINAL_FLUSH_S)
