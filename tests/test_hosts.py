@@ -94,7 +94,7 @@ def counted_as_missed(log: str) -> int:
 
 @pytest.mark.parametrize(("host", "kind", "cut_s"), [("b", "both ways", 1.0), ("b", "both ways", 3.0),
                                                     ("b", "both ways", 5.0), ("b", "one way", 3.0),
-                                                    ("c", "both ways", 5.0)])
+                                                    ("c", "both ways", 5.0), ("b", "both ways", 40.0)])
 def test_a_silent_cut_of_a_host_mid_lap_loses_nothing_the_mesh_still_holds(
         hosts: EmulatedHosts, uncut: HostLap, tmp_path: Path, link_reset: None, host: str, kind: str, cut_s: float):
     """b holds the odometry and the controller, c the markers and both recorders; a one-way

@@ -109,7 +109,7 @@ class BoxesMission:
         self.keys = keys
         self.progress = progress
         self.start = start
-        self.watch = MissionWatch(bus, keys)
+        self.watch = MissionWatch(bus, keys, say=progress)
         self.recovery = ControllerRecovery(bus, keys, self.watch, progress, self._request, self._mark)
 
     def run(self, laps: int, *, timeout: float | None = None, ready_timeout: float = 60.0) -> MissionSummary | None:

@@ -16,7 +16,9 @@ from shared.contract.messages import ControllerStatus, GoalsReply
 from shared.mesh.bus import Bus, take
 from shared.mesh.session import Interrupted
 
-SIM_BACK_TIMEOUT_S = 30.0  # wall s the mission waits for a simulator whose token went (a link down)
+# Wall s the mission waits for a simulator whose token went (a link down, a host cut off):
+# a lockstep sim holds time while its participants are away, so waiting loses nothing.
+SIM_BACK_TIMEOUT_S = 120.0
 ODOMETRY_MISSING_S = 30.0  # wall s a closed loop may hold the world for its odometry before the mission gives up
 
 
@@ -48,8 +50,9 @@ class _Handed:
 class MissionWatch:
     """One robot's controller and the simulators, as events arrive (see the module docstring)."""
 
-    def __init__(self, bus: Bus, keys: Keys):
+    def __init__(self, bus: Bus, keys: Keys, *, say: Callable[[str], None] = lambda _line: None):
         self.bus = bus
+        self.say = say  # a line for the user (the simulator gone, and back)
         # Only the (sparse) controller status and tokens: the poses of the instants that
         # matter come from markers, so the mission adds no per-tick load to the mesh.
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
@@ -61,6 +64,7 @@ class MissionWatch:
         self.sims: set[str] = set()  # the simulators' tokens now
         self.sim_gone: tuple[str, float, int] | None = None  # (its token, wall time, sim stamp) when it went
         self.sim_lost: str | None = None  # why the mission cannot go on
+        self.sim_away_s = 0.0  # wall s the simulator was away and came back: no wait counts them
         self.held_for: tuple[str, float] | None = None  # what the controller holds the world for, since (wall s)
         self.handlers: dict[type, Callable] = {ControllerStatus: self._on_status,
                                                _ControllerPresence: self._on_controller, _SimPresence: self._on_sim}
@@ -85,6 +89,7 @@ class MissionWatch:
     def wait(self, condition: Callable[[], bool], what: str, timeout: float, *,
              controller_needed: bool = False) -> None:
         deadline = time.monotonic() + timeout
+        away_before = self.sim_away_s
         self.take(timeout=0)  # what came while the mission did something else, before it is judged
         while not condition():
             if self.bus.stop.is_set():
@@ -93,7 +98,7 @@ class MissionWatch:
             self._check_hold()
             if controller_needed and self.controller_lost:
                 raise ControllerLost()
-            if time.monotonic() > deadline:
+            if time.monotonic() > deadline + self.sim_away_s - away_before + self._away_now():
                 raise TimeoutError(f"mission: timed out after {timeout:g} s waiting for {what}")
             self.take()
 
@@ -131,13 +136,18 @@ class MissionWatch:
             self.sims.discard(event.key)
             if self.status is not None and self.sim_gone is None:
                 self.sim_gone = (event.key, time.monotonic(), self.status.stamp_ns)
+                self.say(f"mission: the simulator went away at sim time {self.status.stamp_ns * 1e-9:.1f} s (a link "
+                         f"down? its host cut off?): waiting up to {SIM_BACK_TIMEOUT_S:g} s for it")
             return
         self.sims.add(event.key)
         if self.sim_gone is None:
             return
-        key, _since, stamp_ns = self.sim_gone
+        key, since, stamp_ns = self.sim_gone
         self.sim_gone = None
-        if event.key != key:
+        self.sim_away_s += time.monotonic() - since
+        if event.key == key:
+            self.say(f"mission: the simulator is back after {time.monotonic() - since:.1f} s (the same run): going on")
+        else:
             self.sim_lost = (f"the simulator went away at sim time {stamp_ns * 1e-9:.1f} s and another run of it "
                              "started (its world and time are new): run the mission again")
 
@@ -147,6 +157,10 @@ class MissionWatch:
         if self.held_for is not None and time.monotonic() - self.held_for[1] > ODOMETRY_MISSING_S:
             raise RuntimeError(f"the controller has held the world for {ODOMETRY_MISSING_S:g} s waiting for "
                                f"{self.held_for[0]}: is the odometry running (or waiting for odom/reset)?")
+
+    def _away_now(self) -> float:
+        """Wall s the simulator has been away, if it is now."""
+        return time.monotonic() - self.sim_gone[1] if self.sim_gone is not None else 0.0
 
     def _check_sim(self) -> None:
         if self.sim_lost is None and self.sim_gone is not None:
