@@ -81,7 +81,7 @@ class FakeBus(Bus):
         self._subscribers: list[tuple[zenoh.KeyExpr, Callable[[str, bytes], None]]] = []
         self._queryables: dict[str, Callable[[FakeQuery], None]] = {}
         self._token_watchers: list[tuple[zenoh.KeyExpr, Callable[[str, bool], None]]] = []
-        self.tokens: set[str] = set()
+        self.declared_tokens: set[str] = set()  # this process's own, and those of others (set_token)
         self.published: dict[str, list[Message]] = defaultdict(list)  # every put, by key
         self.responders: dict[str, Callable[[Message | None], Message]] = {}
         self.requests: dict[str, list[Message | None]] = defaultdict(list)  # what the node asked
@@ -115,11 +115,11 @@ class FakeBus(Bus):
         self._token_watchers.append((zenoh.KeyExpr(key), on_change))
 
     def declare_token(self, key: str) -> str:
-        self.tokens.add(key)
+        self.declared_tokens.add(key)
         return key
 
     def undeclare(self, entity: Any) -> None:
-        self.tokens.discard(entity)
+        self.declared_tokens.discard(entity)
 
     def settle(self, *, first_link_timeout: float = 0.0) -> None:
         """No links to settle in one process."""
@@ -172,8 +172,13 @@ class FakeBus(Bus):
         self._queryables[key](query)
         return query
 
+    def tokens(self, key: str, *, timeout: float = 1.0) -> list[str]:
+        target = zenoh.KeyExpr(key)
+        return sorted(token for token in self.declared_tokens if zenoh.KeyExpr(token).intersects(target))
+
     def set_token(self, key: str, alive: bool) -> None:
         """A liveliness token of another process appears or vanishes."""
+        (self.declared_tokens.add if alive else self.declared_tokens.discard)(key)
         target = zenoh.KeyExpr(key)
         for key_expr, on_change in self._token_watchers:
             if key_expr.intersects(target):

@@ -144,3 +144,34 @@ def test_a_second_real_sim_is_still_refused_while_a_forged_token_lives(mesh: Loc
                              "tcp/127.0.0.1:0"], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert second.returncode == 2
     assert "another simulator already serves robot 'diffbot'" in second.stderr
+
+
+def test_a_forged_state_batch_of_another_epoch_drops_nothing_and_the_lap_completes(mesh: LocalMesh, tmp_path):
+    """One `state` batch from a plain client claiming a restarted sim (another epoch),
+    mid-lap in closed loop: the controller took it for a restart and dropped its goals, the
+    odometry re-baselined its encoders twice, and the mission timed out after 134 s. Now
+    the claim is checked (no simulator answers `sim/info` with that epoch or holds its
+    `sim/alive` token), the batch is skipped and counted, and the lap completes."""
+    mesh.start_sim()
+    markers = tmp_path / "markers.jsonl"
+    for service, *args in (("odometry",), ("controller", "--mode", "closed-loop"), ("markers", "--file", str(markers))):
+        mesh.start(service, *args)
+    mesh.wait_until_answering("sim", "odometry", "controller", "markers")
+    mission = subprocess.Popen([sys.executable, "-m", "services.cli", "mission", "boxes", "--laps", "1", "--connect",
+                                mesh.endpoint, "--run-dir", str(tmp_path)], cwd=REPO, stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(lambda: markers.exists() and len(markers.read_text().splitlines()) >= 2, timeout=60,
+                 what="the lap's first drive")
+        forged = msgspec.msgpack.decode(state_payload(1)) | {"epoch": 424242}
+        mesh.bus.session.put(mesh.keys.state, msgspec.msgpack.encode(forged))
+        _out, err = mission.communicate(timeout=120)
+    finally:
+        mission.kill()
+    assert mission.returncode == 0, err[-2000:]
+    closure = json.loads((tmp_path / "summary.json").read_text())["closure"]
+    assert closure["true_distance_from_start_m"] < 0.01 and closure["odom_error_m"] < 0.01, closure
+    for service in ("odometry", "controller"):
+        malformed = mesh.bus.request(mesh.keys.stats(service), None, ServiceStats).malformed
+        assert malformed == {"state (unconfirmed epoch)": 1}, malformed
+        assert "restarted" not in mesh.services[service].output

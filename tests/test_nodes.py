@@ -268,10 +268,30 @@ def test_odometry_batches_its_woken_rows_apart_from_a_new_sim_runs(bus):
     node = OdometryService(bus, KEYS, threading.Event(), RobotParams())
     bus.put(KEYS.lockstep_state, state([0, 1, 2], epoch=1))
     node.handle_pending()
+    restarted(bus, epoch=2)
     bus.put(KEYS.state, state([0, 1], epoch=2))  # the sim restarted: its stamps start again
     node.handle_pending()
     assert [b.stamp_ns for b in bus.published[KEYS.odom_batch]] == [[stamp(0), stamp(1), stamp(2)],
                                                                      [stamp(0), stamp(1)]]
+
+
+def restarted(bus: FakeBus, *, epoch: int) -> None:
+    """The sim restarted as run `epoch`: its token, and its sim/info says so."""
+    info = bus.responders[KEYS.sim_info]
+    bus.responders[KEYS.sim_info] = lambda request: msgspec.structs.replace(info(request), epoch=epoch)
+    bus.set_token(KEYS.sim_alive(epoch), True)
+
+
+def test_odometry_keeps_its_encoder_baseline_on_a_claim_of_a_new_epoch_no_simulator_answers_for(bus):
+    node = OdometryService(bus, KEYS, threading.Event(), RobotParams())
+    bus.put(KEYS.state, state([0, 1, 2], wheels=[(0.0, 0.0), (2.0, 2.0), (4.0, 4.0)]))
+    node.handle_pending()
+    bus.put(KEYS.state, state([0], epoch=9, wheels=[(0.0, 0.0)]))  # forged: time and encoders from zero
+    node.handle_pending()
+    bus.put(KEYS.state, state([3], wheels=[(6.0, 6.0)]))
+    node.handle_pending()
+    assert bus.malformed == {"state (unconfirmed epoch)": 1}
+    assert bus.last(KEYS.odom_batch).distance[-1] == pytest.approx(0.3)  # 6 rad of 0.05 m wheels, no jump
 
 
 def test_odometry_publishes_its_propagated_covariance_and_keeps_it_across_a_restart(bus, tmp_path):
@@ -495,7 +515,8 @@ def test_a_wheel_command_stamped_far_from_sim_time_is_refused_and_pins_nothing(b
     assert (sim.robots[0].command.left, sim.robots[0].command.right) == (1.0, 1.0)  # the next honest command still wins
 
 
-def test_a_state_batch_from_far_ahead_is_refused_and_a_new_sim_run_drops_the_goals(bus):
+def test_a_state_batch_from_far_ahead_or_of_an_unconfirmed_epoch_is_refused_and_a_new_sim_run_drops_the_goals(
+        bus):
     node = controller(bus)
     bus.query(KEYS.controller_goals, GoalsRequest(goals=[Goal(x=100.0, y=0.0)]))
     node.handle_pending()
@@ -507,11 +528,20 @@ def test_a_state_batch_from_far_ahead_is_refused_and_a_new_sim_run_drops_the_goa
     assert bus.malformed == {"state (tick jump)": 1} and len(promises(bus)) == promised
     sim_at(node, bus, *range(1, 31))
     assert node.sim_tick == 30
-    bus.put(KEYS.state, state([0], epoch=7))  # the sim restarted: time from zero, a new world
+    bus.put(KEYS.state, state([0], epoch=7))  # a claim that the sim restarted: nobody answers for epoch 7
+    node.handle_pending()
+    node.after_event()
+    assert not node.executor.idle and node.sim_tick == 30
+    assert bus.malformed["state (unconfirmed epoch)"] == 1
+    # The sim restarted: its token and its sim/info say epoch 7; time from zero, a new world.
+    restarted(bus, epoch=7)
+    node.epochs.last_check = -1e9  # (the check is asked again no sooner than twice a second)
+    bus.put(KEYS.state, state([0], epoch=7))
     node.handle_pending()
     node.after_event()
     assert node.executor.idle and node.sim_tick == 0
     assert promises(bus)[-1].until_ns == stamp(1)  # idle, tick by tick, on the new sim's time
+    assert bus.last(KEYS.controller_status).aborted.startswith("the simulator restarted (epoch 7, was 0)")
 
 
 def test_a_closed_loop_goal_that_makes_no_progress_is_aborted_naming_what_it_touches(bus):

@@ -21,7 +21,15 @@ from cryptography.x509.oid import NameOID
 
 from services.tools.supervision import ServiceProcess
 from shared.contract.keys import Keys
-from shared.contract.messages import GroundTruth, Odometry, ResetReply, ResetRequest, SimInfo, WheelCommand
+from shared.contract.messages import (
+    GroundTruth,
+    Odometry,
+    ResetReply,
+    ResetRequest,
+    ServiceStats,
+    SimInfo,
+    WheelCommand,
+)
 from shared.mesh.access_control import ROLES
 from shared.mesh.bus import Bus, RequestError, encode
 from shared.mesh.session import ZenohConfigError, build_config, free_port, open_session
@@ -205,6 +213,11 @@ def test_secure_flags_that_cannot_work_stop_with_one_line(tmp_path: Path):
     assert secure_init(tmp_path / "s").returncode == 0
     plain = run_cli("demo", "--laps", "1", "--secure", str(tmp_path / "s"), "--endpoint", "tcp/127.0.0.1:7447")
     assert plain.returncode == 2 and "is not TLS" in plain.stderr and plain.stderr.count("\n") == 1
+    # `secure init` keeps the CA's key beside the certificates; a router (compose's container
+    # mounts its folder read-write) refuses to start with it there.
+    router = run_cli("router", "--secure", str(tmp_path / "s"), "--listen", "tls/127.0.0.1:0", timeout=60)
+    assert router.returncode == 2 and router.stderr.count("\n") == 1, router.stderr
+    assert f"{tmp_path / 's' / 'ca.key'}: the CA's key is in the router's --secure folder" in router.stderr
 
 
 def _newest(samples: queue.SimpleQueue):
@@ -242,3 +255,17 @@ def test_a_cut_or_foreign_secret_of_a_client_role_is_refused_at_once_naming_the_
                                   text=True, timeout=60)
         assert odometry.returncode == 2 and words in odometry.stderr, odometry.stderr
         assert odometry.stderr.count("\n") == 1 and time.monotonic() - started < 10
+
+
+def test_a_wildcard_stats_query_is_answered_by_every_service(secure_mesh: SecureMesh):
+    """`wheelmesh/<robot>/*/stats` got only the sim's answer: the services replied on the
+    query's wildcard key, which the router's reply rules (one key each) refuse. They reply
+    on their own key now."""
+    keys = secure_mesh.keys
+    for service in ("odometry", "controller", "markers"):
+        secure_mesh.start(service)
+    viewer = secure_mesh.session("viewer")
+    for service in ("odometry", "controller", "markers"):
+        viewer.request_when_answering(keys.stats(service), None, ServiceStats, timeout=30)
+    answered = {stats.service for stats in viewer.request_all(f"{keys.prefix}/*/stats", None, ServiceStats, timeout=5)}
+    assert answered == {"sim", "odometry", "controller", "markers"}, answered

@@ -48,6 +48,7 @@ from shared.mesh.bus import Answer, BadRequest, Bus, RequestError
 from shared.mesh.lockstep import LockstepParticipant
 from shared.mesh.node import ConfigError, Node, ServiceContext, add_service_arguments
 from shared.mesh.odometry_resume import OdometryStateKeeper
+from shared.mesh.sim_epoch import EpochCheck
 
 Pose = tuple[float, float, float]  # x, y, theta of an odometry row
 
@@ -138,6 +139,7 @@ class ControllerService(Node):
         # rate. The woken rows themselves are not followed here: the pose of a stamp says
         # the sim is there, and a delivery costs its receiver 105-160 us of CPU on 2
         # virtual cores (docs/results.md, "What one delivery costs").
+        self.epochs = EpochCheck(bus, keys)  # a new epoch is checked before the goals are dropped for it
         self.subscribe(keys.state, StateBatch, self._on_state)
         self.odometry_state = OdometryStateKeeper()
         self.subscribe(keys.odom_batch, OdometryBatch, self._on_odometry)
@@ -153,6 +155,11 @@ class ControllerService(Node):
 
     def _on_state(self, batch: StateBatch) -> None:
         if batch.epoch != self.epoch:
+            if self.epoch is not None and not self.epochs.confirmed(batch.epoch):
+                # A claim that the sim restarted that no simulator answers for: the goals stay.
+                self.bus.count_malformed("state (unconfirmed epoch)", f"epoch {batch.epoch}: no simulator answers "
+                                         f"for it (following {self.epoch})")
+                return
             self.state_tick = -1
         repeated = batch.tick[-1] <= self.state_tick
         self.state_tick = max(self.state_tick, batch.tick[-1])
@@ -189,8 +196,10 @@ class ControllerService(Node):
         """A (re)started sim: its time begins again at zero and its world is new, so what
         was planned for the old one is dropped."""
         if self.epoch is not None:
-            self.log.warning("the simulator restarted: %d goal(s) dropped; following its new time",
-                             self.executor.abort())
+            dropped = self.executor.abort()
+            if dropped:  # the mission learns it from the status at once, not at its timeout
+                self.aborted = f"the simulator restarted (epoch {epoch}, was {self.epoch}): its world and time are new"
+            self.log.warning("the simulator restarted: %d goal(s) dropped; following its new time", dropped)
             self.timebase, self.next_tick, self.sim_tick, self.sim_stamp_ns = None, None, -1, -1
             self.odom, self.newest_odom, self.first_odom_ns = StampedHistory(RECENT_ODOM), None, None
             self.reports.clear()

@@ -60,6 +60,7 @@ from shared.mesh.batch_history import BatchHistory, fetch_history
 from shared.mesh.bus import BadRequest, Bus, RequestError, encode
 from shared.mesh.node import ConfigError, Node, ServiceContext, add_service_arguments
 from shared.mesh.odometry_resume import newest_state
+from shared.mesh.sim_epoch import EpochCheck
 
 JOINTS = ("left_wheel_joint", "right_wheel_joint")
 CHECKPOINT_PERIOD_S = 0.05  # wall s between checkpoint writes, at most
@@ -148,6 +149,7 @@ class OdometryService(Node):
         self.woken_pub = bus.publisher(keys.lockstep_odom)
         # Rows sent at once on `@lockstep/odom`, not yet in an `odom/batch` (see `_on_woken_state`).
         self.unbatched: list[OdometryBatch] = []
+        self.epochs = EpochCheck(bus, keys)  # a new epoch is checked before the encoders are re-baselined for it
         self.subscribe_keyed(keys.state, StateBatch, self._route_state)
         self.subscribe_keyed(keys.lockstep_state, StateBatch, self._route_state)
         self.serve(keys.odom_reset, ResetRequest, self._reset)
@@ -255,6 +257,11 @@ class OdometryService(Node):
         if not self.started and not self._start(batch):
             return None
         if batch.epoch != self.epoch:
+            if self.epoch is not None and not self.epochs.confirmed(batch.epoch):
+                # A claim that the sim restarted that no simulator answers for: the baseline stays.
+                self.bus.count_malformed("state (unconfirmed epoch)", f"epoch {batch.epoch}: no simulator answers "
+                                         f"for it (following {self.epoch})")
+                return None
             self._new_epoch(batch.epoch)
         fresh = [i for i, stamp in enumerate(batch.stamp_ns) if stamp > self.last_stamp_ns]
         if not fresh:

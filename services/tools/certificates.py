@@ -24,6 +24,8 @@ HOSTS = ("localhost", "127.0.0.1", "::1", "sim", "router")  # compose's service 
 VALID_DAYS = 365
 
 
+CA_KEY = "ca.key"  # the CA's key: it signs new identities (keep it off the robots; a router refuses it)
+
 def subject_names(hosts: list[str]) -> list[x509.GeneralName]:
     names: list[x509.GeneralName] = []
     for host in hosts:
@@ -53,7 +55,7 @@ def write_secrets(directory: Path, hosts: list[x509.GeneralName], *, days: int, 
           .sign(ca_key, hashes.SHA256()))
     _write_certificate(directory / CA_CERTIFICATE, ca)
     if keep_ca_key:
-        _write_key(directory / "ca.key", ca_key)
+        _write_key(directory / CA_KEY, ca_key)
     for role in ROLES:
         key = ec.generate_private_key(ec.SECP256R1())
         certificate = (

@@ -16,7 +16,7 @@ import argparse
 import os
 from pathlib import Path
 
-from services.tools.certificates import HOSTS, VALID_DAYS, subject_names, write_secrets
+from services.tools.certificates import CA_KEY, HOSTS, VALID_DAYS, subject_names, write_secrets
 from shared.mesh.node import ConfigError, ServiceContext, add_service_arguments
 from shared.mesh.session import CA_CERTIFICATE
 
@@ -36,6 +36,12 @@ def run(args: argparse.Namespace) -> int:
     if args.make_secrets and args.secure is None:
         raise ConfigError("--make-secrets needs --secure DIR")
     user = _parse_user(args.run_as) if args.run_as else None
+    if args.secure is not None and (Path(args.secure) / CA_KEY).exists():
+        # As `secure init` leaves it: the router (under compose, its container, which mounts
+        # the folder read-write) would hold what signs new identities, and never needs it.
+        raise ConfigError(f"{Path(args.secure) / CA_KEY}: the CA's key is in the router's --secure folder, and the "
+                          f"router never needs it: move it off this host's mesh folders (e.g. `mv "
+                          f"{Path(args.secure) / CA_KEY} ~/wheelmesh-{CA_KEY}`) and start again")
     if args.make_secrets and not (Path(args.secure) / CA_CERTIFICATE).exists():
         directory = Path(args.secure)
         directory.mkdir(parents=True, exist_ok=True)

@@ -78,6 +78,9 @@ class QueryEvent:
     request_type: type[Message] | None
     handler: Callable[[Any], Message]
     deferred: bool = False  # the handler takes this event and replies when it can
+    # The served key when it has no wildcard: a reply on it, not on the query's own key
+    # (`wheelmesh/diffbot/*/stats`), passes a router's reply rules, which name each key.
+    reply_key: str | None = None
 
     @property
     def key(self) -> str:
@@ -102,7 +105,7 @@ class QueryEvent:
 
     def reply(self, message: Message) -> None:
         try:
-            self.query.reply(self.query.key_expr, encode(message), encoding=MSGPACK)
+            self.query.reply(self.reply_key or self.query.key_expr, encode(message), encoding=MSGPACK)
         finally:
             self.query.drop()  # finalise now so the querier is not left waiting
 
@@ -359,8 +362,10 @@ class Bus:
         An empty payload decodes to `request_type()` (all defaults) when that is possible.
         """
 
+        reply_key = None if "*" in key or "$" in key else key
+
         def on_query(query: zenoh.Query) -> None:
-            inbox.put(QueryEvent(self, query, request_type, handler, deferred))
+            inbox.put(QueryEvent(self, query, request_type, handler, deferred, reply_key))
 
         self._declared.append(self.session.declare_queryable(key, on_query))
 

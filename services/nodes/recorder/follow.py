@@ -18,6 +18,7 @@ from shared.contract.keys import Keys
 from shared.contract.messages import OdometryBatch, StateBatch, rows_after
 from shared.mesh.batch_history import fetch_history
 from shared.mesh.bus import Bus, RequestError
+from shared.mesh.sim_epoch import EpochCheck
 
 GAP_RETRY_S = 1.0  # wall s between attempts to fetch missed rows (our link may still be coming back)
 GAP_GIVE_UP_S = 60.0
@@ -53,12 +54,17 @@ class StreamFollower:
         self.last_tick: int | None = None  # its tick (a gap after it is fetched from the sim's history)
         self.last_odom_ns = -1  # the newest odometry row handed on
         self.epoch: int | None = None  # the sim run followed
+        self.epochs = EpochCheck(bus, keys)  # a new epoch is checked before the stream starts again from zero
         self.gap: _Gap | None = None  # rows missed, being fetched
         self.backlog: list[StateBatch | OdometryBatch] | None = None  # what arrived meanwhile, in order
         self.next_gap_try = 0.0
 
     def on_state(self, batch: StateBatch) -> None:
         if batch.epoch != self.epoch:
+            if self.epoch is not None and not self.epochs.confirmed(batch.epoch):
+                self.bus.count_malformed("state (unconfirmed epoch)", f"epoch {batch.epoch}: no simulator answers "
+                                         f"for it (following {self.epoch})")
+                return
             if self.epoch is not None:  # a restarted sim: its time starts again at zero
                 self.log.warning("the simulator restarted (epoch %d): recording its rows from zero", batch.epoch)
                 self.last_state_ns, self.last_tick, self.last_odom_ns = -1, None, -1
