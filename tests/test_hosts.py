@@ -13,6 +13,7 @@ import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from urllib.parse import quote
 
 import pytest
 
@@ -21,6 +22,7 @@ from services.tools.hosts_lap import HOSTS, HostLap, lap_across_hosts, wait_for_
 from services.tools.hosts_lap import final_poses as poses
 from shared.contract.mcap_format import read_log
 from shared.contract.messages import StateBatch
+from tests.browser import HeadlessPage, chromium_binary
 from tests.recordings import stamps_of
 from tests.test_viewer import WINDOW, _vulkan_software_driver, check_course_view
 
@@ -193,7 +195,8 @@ client.save_screenshot(sys.argv[2])
 def test_the_live_run_opens_in_a_viewer_on_another_host(hosts: EmulatedHosts, tmp_path: Path, link_reset: None):
     """The recorder on c serves the recording as it is written (`--serve`); a Rerun viewer on
     b connects to it across the network (`rerun --connect rerun+http://<c>:9876/proxy`) and
-    shows the truth and the estimate along the whole course."""
+    shows the truth and the estimate along the whole course. Then the recording, served
+    from c, opens in Rerun's web viewer in a headless Chromium on b."""
     hosts.set_link(delay_ms=2)
     png = tmp_path / "from-b.png"
 
@@ -214,3 +217,46 @@ def test_the_live_run_opens_in_a_viewer_on_another_host(hosts: EmulatedHosts, tm
                            after=look_from_b)
     assert_whole(lap)
     check_course_view(png)
+    if chromium_binary() is not None:  # `.ci/run` installs it
+        web = tmp_path / "from-b-web.png"
+        assert open_in_a_browser_on_b(hosts, lap.outputs["rrd"], web, tmp_path), "the web viewer never showed it"
+        check_course_view(web)
+
+
+WEB_VIEWER_PORT = 9090
+RECORDING_PORT = 9878
+
+
+def shows_the_course(png: Path) -> bool:
+    try:
+        check_course_view(png)
+    except AssertionError:
+        return False
+    return True
+
+
+def open_in_a_browser_on_b(hosts: EmulatedHosts, rrd: Path, png: Path, logs: Path) -> bool:
+    """c serves `rrd` over gRPC (`rerun --serve-grpc`); b serves Rerun's web viewer
+    (`rerun --serve-web <c's URL>`) and opens it in a headless Chromium, whose page connects
+    to c. Pointed at the recorder's live stream instead, this browser gave no screenshot
+    within 180 s, twice (not found why; likely its WASM viewer, ingesting on the page's one
+    thread and drawing on SwiftShader, never finished a frame while the sim streamed on)."""
+    recording = f"rerun+http://{hosts.address('c')}:{RECORDING_PORT}/proxy"
+    served = hosts.run("c", [sys.executable, "-m", "rerun", "--serve-grpc", "--port", str(RECORDING_PORT), str(rrd)],
+                       logs / "grpc.log")
+    pages = hosts.run("b", [sys.executable, "-m", "rerun", "--serve-web", "--web-viewer-port", str(WEB_VIEWER_PORT),
+                            recording], logs / "web-viewer.log")
+    page = None
+    try:
+        time.sleep(3.0)  # both listening
+        # WebGL, on Chromium's SwiftShader (WebGPU there would take a software Vulkan).
+        url = f"http://127.0.0.1:{WEB_VIEWER_PORT}/?url={quote(recording, safe='')}&renderer=webgl"
+        page = HeadlessPage(url, WINDOW, netns=hosts.namespace("b"))
+        # The page compiles the viewer's WASM first (10 to 30 s here), then streams.
+        return page.screenshot_when(png, shows_the_course, timeout=120)
+    finally:
+        if page is not None:
+            page.close()
+        for process in (pages, served):
+            os.killpg(process.pid, signal.SIGTERM)
+            process.wait(timeout=20)

@@ -99,6 +99,7 @@ class EmulatedHosts:
             # back (in from the TUN device) is routed by the main table to its host.
             _ip("-n", self.wan, "rule", "add", "iif", outside, "lookup", TUN_TABLE)
         ready = self.workdir / "delay-line.ready"
+        ready.unlink(missing_ok=True)  # a stale one (a workdir used before) would be taken for this line's
         self.delay_line = subprocess.Popen(
             [*wan, sys.executable, "-m", "services.tools.delay_line", "--device", TUN_DEVICE,
              "--settings", str(self.settings_path), "--ready", str(ready)],
