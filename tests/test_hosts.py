@@ -131,8 +131,9 @@ def test_hosts_that_cannot_reach_each_other_are_named_within_seconds_and_clients
     lap = lap_across_hosts(hosts, tmp_path / "peers", timeout=60)
     assert lap.status == 1, lap.failure()
     assert lap.wall_s < 30, lap.wall_s
-    last = lap.log("mission").strip().splitlines()[-2:]
-    assert any(f"no link to the peers on {hosts.address('c')}" in line for line in last), last
+    # Its one error line (Zenoh's own warnings of links it cannot make may come after it).
+    (error,) = [line for line in lap.log("mission").splitlines() if line.startswith("wheelmesh mission: error:")]
+    assert f"no link to the peers on {hosts.address('c')}" in error, error
     assert f"peer(s) on {hosts.address('b')}" in lap.log("markers")
     as_clients = lap_across_hosts(hosts, tmp_path / "clients", client=True)
     assert_whole(as_clients)
