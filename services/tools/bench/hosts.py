@@ -8,11 +8,15 @@ way) beside the sim's stepping. If every period waited out a whole round trip, a
 would last at most max(T, 2d + T) (T: the period without delay, which holds what the
 round trip does on the way). `share` is how much of the added round trip the periods
 actually pay: (period - T) / 2d. Open loop promises seconds ahead, so delay costs it next
-to nothing. Needs root (network namespaces); without, one line says so.
+to nothing. Then the three topologies side by side, alternating (peers, the default;
+every service a client of the sim's router; a router per host, each host's share started
+with `up --only --router`), a closed-loop lap each at 1 ms each way. Needs root (network
+namespaces); without, one line says so.
 """
 
 from __future__ import annotations
 
+import statistics
 import tempfile
 from pathlib import Path
 
@@ -29,6 +33,9 @@ SETTINGS = [(CLOSED_LOOP, d, 0.0) for d in (0, 1, 5, 20)] + [(CLOSED_LOOP, 5, lo
 # Wall time is given per 0.1 s of sim time: one closed-loop period at the controller's
 # default (6 ticks of 60 Hz; `wheelmesh controller --help`).
 PERIOD_S = 0.1
+TOPOLOGIES = {"peers": {}, "clients of the hub": {"client": True}, "a router per host": {"by_up": True, "router": True}}
+TOPOLOGY_DELAY_MS = 1.0
+TOPOLOGY_ROUNDS = 3
 
 
 class HostRun(msgspec.Struct):
@@ -44,8 +51,15 @@ class HostRun(msgspec.Struct):
     same_poses: bool | None = None  # the final poses those of the mode's run without delay, to the bit
 
 
+class TopologyRuns(msgspec.Struct):
+    topology: str
+    wall_s: list[float]  # one closed-loop lap each round; a failed one is not counted
+    same_poses: bool  # every completed lap's final poses those of the first peers' lap
+
+
 class Hosts(msgspec.Struct):
     runs: list[HostRun] = []
+    topologies: list[TopologyRuns] = []
     skipped: str | None = None
 
 
@@ -74,7 +88,24 @@ def measure(laps: int = 1) -> Hosts:
                 run.bound_ms = max(base, 2 * delay_ms + base)
                 run.share = (run.period_ms - base) / (2 * delay_ms) if delay_ms else None
             runs.append(run)
-    return Hosts(runs=runs)
+        topologies = _compare_topologies(hosts, Path(workdir))
+    return Hosts(runs=runs, topologies=topologies)
+
+
+def _compare_topologies(hosts: EmulatedHosts, workdir: Path) -> list[TopologyRuns]:
+    hosts.set_link(delay_ms=TOPOLOGY_DELAY_MS)
+    walls: dict[str, list[float]] = {name: [] for name in TOPOLOGIES}
+    poses: dict[str, list[dict]] = {name: [] for name in TOPOLOGIES}
+    for round_ in range(TOPOLOGY_ROUNDS):  # alternating: a slow spell of the machine spreads over all
+        for name, how in TOPOLOGIES.items():
+            lap = lap_across_hosts(hosts, workdir / f"{name.replace(' ', '-')}-{round_}", timeout=600, **how)
+            if lap.status == 0:
+                walls[name].append(lap.summary["wall_time_s"])
+                poses[name].append(final_poses(lap.summary))
+    reference = next(iter(poses["peers"]), None)
+    return [TopologyRuns(topology=name, wall_s=walls[name],
+                         same_poses=reference is not None and all(p == reference for p in poses[name]))
+            for name in TOPOLOGIES]
 
 
 def print_hosts(h: Hosts) -> None:
@@ -90,3 +121,8 @@ def print_hosts(h: Hosts) -> None:
         print(f"{r.mode:<12}{r.delay_ms:>9g}{100 * r.loss:>8g}{r.wall_s / r.laps:>8.1f}{r.period_ms:>10.2f}"
               f"{bound:>8}{share:>7}  {poses}")
     print("  ms/0.1 s: wall ms per closed-loop period of sim time; bound: max(T, 2d + T); share: (period - T) / 2d")
+    print(f"\ntopologies, a closed-loop lap at {TOPOLOGY_DELAY_MS:g} ms each way, {TOPOLOGY_ROUNDS} alternating rounds")
+    for t in h.topologies:
+        laps = ", ".join(f"{wall:.1f}" for wall in t.wall_s) or "none completed"
+        median = f"{statistics.median(t.wall_s):.1f} s" if t.wall_s else "-"
+        print(f"  {t.topology:<20} median {median:>7} ({laps}); poses {'same' if t.same_poses else 'differ'}")
