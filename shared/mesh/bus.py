@@ -570,11 +570,11 @@ def _is_late(error: zenoh.ReplyError) -> bool:
 
 
 def _no_reply_text(key: str, timeout: float) -> str:
-    return f"{key}: no reply within {timeout:g} s (is the service running?{reach.hint()})"
+    return f"{key}: no reply within {round(timeout, 1):g} s (is the service running?{reach.hint()})"
 
 
 def _late_text(key: str, timeout: float) -> str:
-    return f"{key}: no reply within {timeout:g} s (the service did not answer in time{reach.hint()})"
+    return f"{key}: no reply within {round(timeout, 1):g} s (the service did not answer in time{reach.hint()})"
 
 
 def _error_text(payload: bytes) -> str:

@@ -120,8 +120,7 @@ class Recorder(Node):
         if viewer_url is not None:
             self.viewer_sinks.append(rr.GrpcSink(viewer_url) if viewer_url else rr.GrpcSink())
         self.blueprint = blueprint(scenes)
-        self.disk: DiskGuard | None = DiskGuard(self.segment)
-        self.file_stopped = False  # the file could not be written (a full disk): no picture either
+        self.disk: DiskGuard | None = DiskGuard(self.segment)  # None once the file is stopped (a full disk)
         self._open_the_file()
         names = ", ".join(k.robot for k in fleet)
         self.rec.send_recording_name(f"wheelmesh {names} {time.strftime('%Y-%m-%d %H:%M:%S')}")
@@ -183,7 +182,6 @@ class Recorder(Node):
         never return), so it is abandoned, and the process leaves without it (`run`)."""
         self.log.error("%s: the recording %s stops here; the mesh goes on", why, self.segment)
         self.disk = None
-        self.file_stopped = True
         failed = failed or DiskGuard.full(self.segment)
         if not failed:
             try:
@@ -209,6 +207,11 @@ class Recorder(Node):
             self.log.error("%s repaired: %s", self.segment, "nothing of it was whole: left an empty recording"
                            if readable is None else f"{readable // 1024} kB readable up to its last whole message")
 
+    @property
+    def file_stopped(self) -> bool:
+        """The file could not be written on (a full disk): no picture is tried either."""
+        return self.disk is None
+
     def _open_the_file(self) -> None:
         """The file and the viewer as the stream's sinks; on a full disk, one line and the
         viewer alone (the mesh goes on; `up` would restart a recorder that stopped into the
@@ -229,7 +232,6 @@ class Recorder(Node):
         self.log.error("cannot write the recording %s (%s): nothing is recorded to it; the mesh goes on",
                        self.segment, why)
         self.disk = None
-        self.file_stopped = True
         self.rec = self._fresh_stream()
 
     def _fresh_stream(self) -> rr.RecordingStream:
