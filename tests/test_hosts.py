@@ -5,6 +5,7 @@ markers and both recorders on c (services/tools/hosts_lap.py). As root."""
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import signal
@@ -94,19 +95,9 @@ def counted_as_missed(log: str) -> int:
     return sum(int(found) for found in re.findall(r"(\d+) lost for good on state ticks", log))
 
 
-# A known defect: after a cut of 3 s or more (one way or both, of b or of c), b and c (peers
-# that found each other through the hub's gossip) sometimes never link again; each side
-# names the other (shared/mesh/reach.py) and the markers b asks for go unanswered. Seen in
-# 4 of about 30 such laps. Zenoh does not link them again by itself, and zenoh-python has no
-# call to make it. Until fixed, these cases may fail.
-RELINK = pytest.mark.xfail(reason="b and c may stay unlinked after a cut (known defect, docs/deploy.md)",
-                           strict=False)
-
-
 @pytest.mark.parametrize(("host", "kind", "cut_s"), [
-    ("b", "both ways", 1.0), pytest.param("b", "both ways", 3.0, marks=RELINK),
-    pytest.param("b", "both ways", 5.0, marks=RELINK), pytest.param("b", "one way", 3.0, marks=RELINK),
-    pytest.param("c", "both ways", 5.0, marks=RELINK), pytest.param("b", "both ways", 40.0, marks=RELINK)])
+    ("b", "both ways", 1.0), ("b", "both ways", 3.0), ("b", "both ways", 5.0), ("b", "one way", 3.0),
+    ("c", "both ways", 5.0), ("b", "both ways", 40.0)])
 def test_a_silent_cut_of_a_host_mid_lap_loses_nothing_the_mesh_still_holds(
         hosts: EmulatedHosts, uncut: HostLap, tmp_path: Path, link_reset: None, host: str, kind: str, cut_s: float):
     """b holds the odometry and the controller, c the markers and both recorders; a one-way
@@ -130,6 +121,74 @@ def test_a_silent_cut_of_a_host_mid_lap_loses_nothing_the_mesh_still_holds(
         assert holes(mcap) == 0
     print(f"{host} cut silently {kind} for {cut_s:g} s mid-lap: {lap.wall_s:.1f} s against {uncut.wall_s:.1f} s, "
           f"same poses, ticks 0-{final} recorded whole in the .rrd, {holes(mcap)} counted missing in the MCAP")
+
+
+LINKED_PEER = """
+import json, logging, os, sys, time
+from shared.mesh.session import build_config, open_session
+logging.basicConfig(level=logging.INFO)
+session = open_session(build_config(connect=[sys.argv[1]]))
+session.declare_subscriber("relink/**", lambda sample: None)
+session.liveliness().declare_token(f"relink/{session.info.zid()}")
+publisher = session.declare_publisher(f"relink/{session.info.zid()}")
+while True:  # the peers this one links, for the test to read; traffic, as a service has
+    linked = {"me": str(session.info.zid()), "peers": sorted(str(z) for z in session.info.peers_zid())}
+    with open(sys.argv[2] + ".tmp", "w") as file:
+        json.dump(linked, file)
+    os.replace(sys.argv[2] + ".tmp", sys.argv[2])
+    publisher.put(b"tick")
+    time.sleep(0.2)
+"""
+
+
+def test_peers_link_again_after_every_silent_cut(hosts: EmulatedHosts, tmp_path: Path, link_reset: None):
+    """Four peers on b, four on c, linked through a hub on a by gossip; b cut silently for
+    5 s, eight times. A cut can close a link on one side only, and Zenoh's gossip does not
+    dial it again; each peer's reach watch mends it with a gossip probe
+    (shared/mesh/reach.py). Without the probe, about one cut in twelve left a pair unlinked."""
+    hub = f"tcp/{hosts.address('a')}:7447"
+    processes = [hosts.run("a", [sys.executable, "-c", "import time; from shared.mesh.session import build_config, "
+                                 f"open_session; session = open_session(build_config(hub=True, listen=['{hub}'])); "
+                                 "time.sleep(3600)"], tmp_path / "hub.log")]
+    files = [tmp_path / f"{host}{i}.json" for host in "bc" for i in range(4)]
+    processes += [hosts.run(path.name[0], [sys.executable, "-c", LINKED_PEER, hub, str(path)], path.with_suffix(".log"))
+                  for path in files]
+
+    def unlinked() -> dict[str, list[str]] | None:
+        try:
+            views = [json.loads(path.read_text()) for path in files]
+        except (OSError, ValueError):
+            return None  # not started yet
+        everyone = {view["me"] for view in views}
+        missing = {view["me"][:8]: sorted(z[:8] for z in everyone - {view["me"]} - set(view["peers"]))
+                   for view in views}
+        return {me: them for me, them in missing.items() if them}
+
+    def wait_linked(timeout: float) -> float:
+        started = time.monotonic()
+        while (missing := unlinked()) != {}:
+            if time.monotonic() - started > timeout:
+                logs = "".join(path.with_suffix(".log").read_text()[-600:] for path in files)
+                pytest.fail(f"peers unlinked {timeout:g} s after the cut: {missing}\n{logs}")
+            time.sleep(0.2)
+        return time.monotonic() - started
+
+    relinked = []
+    try:
+        wait_linked(30)
+        for _ in range(8):
+            hosts.set_link(cut=["b"])
+            time.sleep(5)
+            hosts.set_link()
+            relinked.append(wait_linked(20))
+            time.sleep(1)
+    finally:
+        for process in processes:  # the hub's port is the sim's in the other tests
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait()
+    probes = sum(path.with_suffix(".log").read_text().count("gossip probe") for path in files)
+    print(f"8 silent cuts of 5 s: every pair of 8 peers linked again within {max(relinked):.1f} s "
+          f"({probes} gossip probes)")
 
 
 def test_hosts_that_cannot_reach_each_other_are_named_within_seconds_and_clients_get_through(

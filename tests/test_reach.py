@@ -67,3 +67,27 @@ def test_a_peer_listens_where_its_host_reaches_the_hub_from(monkeypatch):
     assert listen_endpoint_toward([]) == EPHEMERAL_LOOPBACK
     # the hub serves its admin space read-only, for the peers' reach check
     assert setting(build_config(hub=True), "adminspace/permissions") == {"read": True, "write": False}
+
+
+def test_a_peer_missed_past_the_repair_delay_gets_probes_that_back_off_until_it_links():
+    watch = reach.ReachWatch(_Session(), endpoints=["tcp/10.0.1.2:7447"])
+    hub = {"aa": "10.0.3.2", "bb": "10.0.3.2"}
+    watch.compare(hub, {"bb"}, now=0.0)
+    assert watch.repair_due(0.0) == [] and watch.repair_due(reach.REPAIR_AFTER_S - 0.1) == []
+    first = reach.REPAIR_AFTER_S
+    assert watch.repair_due(first) == ["aa"]
+    assert watch.repair_due(first + reach.REPAIR_BACKOFF_S[0] - 0.1) == []  # backing off
+    second = first + reach.REPAIR_BACKOFF_S[0]
+    assert watch.repair_due(second) == ["aa"]
+    assert watch.repair_due(second + reach.REPAIR_BACKOFF_S[0]) == []  # the second wait is longer
+    assert watch.repair_due(second + reach.REPAIR_BACKOFF_S[1]) == ["aa"]
+    watch.compare(hub, {"aa", "bb"}, now=100.0)  # linked: the next loss starts from the first delay
+    assert watch.repair_due(100.0) == [] and watch.probes == 0
+    watch.compare(hub, {"bb"}, now=200.0)
+    assert watch.repair_due(200.0 + reach.REPAIR_AFTER_S) == ["aa"]
+
+
+def test_a_gossip_probe_is_no_peer_to_link():
+    probe = {"peer": reach.PROBE_ZID_PREFIX + "12", "whatami": "peer", "links": [{"dst": "tcp/10.0.3.2:1"}]}
+    report = {"sessions": [probe]}
+    assert reach.peers_of_router(report) == {}

@@ -8,6 +8,16 @@ session asks it every `CHECK_PERIOD_S` which peers it links, and logs once, as o
 naming the host, each peer the hub links and this one does not (after `GRACE_S`: gossip
 takes a moment to link a newcomer), and once more when the two are linked again.
 
+A link that a cut closed on one side only is mended here too. Zenoh's gossip tries to
+link two peers only when one hears of the other over a new link; a peer that dials back
+while the far side still holds the dead link (until its own lease runs out) is refused
+(`MAX_LINKS`), and nothing tries again. So a peer that misses, for `REPAIR_AFTER_S`, a
+peer its hub links opens a gossip probe: a short-lived session that listens nowhere and
+links to the hub and from there to every peer, handing each the others' addresses over a
+new link, which is what makes Zenoh dial again. Probes back off (`REPAIR_BACKOFF_S`) while
+the two stay unlinked (hosts that truly cannot reach each other); their ids begin with
+`PROBE_ZID_PREFIX`, so that no watch takes one for a peer it should link.
+
 A request that found no reply says, beside its own words, which peers this process
 cannot reach (`hint()`), so a mission waiting for a service on such a host names it.
 """
@@ -18,6 +28,7 @@ import json
 import logging
 import threading
 import time
+import uuid
 import weakref
 
 import zenoh
@@ -25,6 +36,10 @@ import zenoh
 CHECK_PERIOD_S = 2.0
 GRACE_S = 3.5
 QUERY_TIMEOUT_S = 1.5
+REPAIR_AFTER_S = 2.0
+REPAIR_BACKOFF_S = (2.0, 4.0, 8.0, 16.0, 30.0)
+PROBE_LINGER_S = 3.0
+PROBE_ZID_PREFIX = "feed"
 log = logging.getLogger("wheelmesh.reach")
 _WATCHES: weakref.WeakSet[ReachWatch] = weakref.WeakSet()
 
@@ -37,7 +52,9 @@ def peers_of_router(report: dict) -> dict[str, str]:
         if entry.get("whatami") != "peer":
             continue
         links = entry.get("links") or [{}]
-        peers[str(entry.get("peer"))] = _host_of(str(links[0].get("dst", "")))
+        zid = str(entry.get("peer"))
+        if not zid.startswith(PROBE_ZID_PREFIX):
+            peers[zid] = _host_of(str(links[0].get("dst", "")))
     return peers
 
 
@@ -50,12 +67,15 @@ def _host_of(locator: str) -> str:
 class ReachWatch:
     """Compares, every few seconds, the peers `session` links with those its routers link."""
 
-    def __init__(self, session: zenoh.Session, *, endpoints: list[str]):
+    def __init__(self, session: zenoh.Session, *, endpoints: list[str], probe_config: str | None = None):
         self.session = session
         self.endpoints = endpoints
+        self.probe_config = probe_config  # the session's config as JSON, for its gossip probes
         self.me = str(session.info.zid())
         self.missing_since: dict[str, float] = {}
         self.reported: dict[str, str] = {}  # zid -> host: said, and not linked since
+        self.probes = 0  # probes opened since every peer the hub links was last linked here
+        self.next_probe = 0.0
         self._lock = threading.Lock()
         _WATCHES.add(self)
 
@@ -74,7 +94,45 @@ class ReachWatch:
     def check(self, now: float | None = None) -> None:
         hub_peers = self._hub_peers()
         mine = {str(zid) for zid in self.session.info.peers_zid()}
-        self.compare(hub_peers, mine, time.monotonic() if now is None else now)
+        now = time.monotonic() if now is None else now
+        self.compare(hub_peers, mine, now)
+        unlinked = self.repair_due(now)
+        if unlinked and self.probe_config is not None:
+            self._probe(unlinked)
+
+    def repair_due(self, now: float) -> list[str]:
+        """The peers missed for `REPAIR_AFTER_S` if a probe is due now (backing off while
+        they stay unlinked), else []."""
+        with self._lock:
+            unlinked = sorted(zid for zid, since in self.missing_since.items() if now - since >= REPAIR_AFTER_S)
+            if not unlinked:
+                self.probes, self.next_probe = 0, 0.0
+                return []
+            if now < self.next_probe:
+                return []
+            self.next_probe = now + REPAIR_BACKOFF_S[min(self.probes, len(REPAIR_BACKOFF_S) - 1)]
+            self.probes += 1
+            return unlinked
+
+    def _probe(self, unlinked: list[str]) -> None:
+        """Open a gossip probe, let it link to the peers (or `PROBE_LINGER_S` pass), close it."""
+        config = zenoh.Config.from_json5(self.probe_config)
+        config.insert_json5("id", json.dumps(PROBE_ZID_PREFIX + uuid.uuid4().hex[len(PROBE_ZID_PREFIX):]))
+        config.insert_json5("listen/endpoints", "[]")  # dialled by no one: it only dials
+        config.insert_json5("adminspace/enabled", "false")
+        log.info("no link to peer(s) %s for %g s or more: a gossip probe hands them this peer's address again",
+                 " ".join(zid[:8] for zid in unlinked), REPAIR_AFTER_S)
+        probe = zenoh.open(config)
+        try:
+            deadline = time.monotonic() + PROBE_LINGER_S
+            wanted = {self.me, *unlinked}
+            while time.monotonic() < deadline and not self.session.is_closed():
+                if wanted <= {str(zid) for zid in probe.info.peers_zid()}:
+                    time.sleep(0.2)  # its linkstate on those links is sent on linking; let it go out
+                    break
+                time.sleep(0.05)
+        finally:
+            probe.close()
 
     def compare(self, hub_peers: dict[str, str], mine: set[str], now: float) -> None:
         missing = {zid: host for zid, host in hub_peers.items() if zid != self.me and zid not in mine}
@@ -126,7 +184,7 @@ def watch_reach(session: zenoh.Session, config: zenoh.Config) -> None:
     except Exception:
         return
     if mode in (None, "peer") and endpoints:
-        ReachWatch(session, endpoints=[str(e) for e in endpoints]).start()
+        ReachWatch(session, endpoints=[str(e) for e in endpoints], probe_config=str(config)).start()
 
 
 def hint() -> str:
