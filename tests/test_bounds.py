@@ -5,11 +5,13 @@ simulator token."""
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import msgspec
 import pytest
@@ -17,6 +19,7 @@ import pytest
 from shared.contract.messages import Clock, HistoryRequest, ServiceStats, StateBatch
 from shared.mesh.bus import Bus, RequestError
 from shared.mesh.lockstep import LockstepHold
+from shared.mesh.read_queries import CPU_SHARE
 from shared.mesh.session import build_config, free_port, open_session
 
 from conftest import REPO, LocalMesh, run_cli, wait_for
@@ -72,8 +75,13 @@ def test_a_checkpoint_with_the_wrong_covariance_is_refused_in_one_line(tmp_path)
 
 
 def test_history_readers_in_a_loop_cost_themselves_not_the_clock(mesh: LocalMesh, tmp_path):
-    mesh.start_sim()
-    for service, *args in (("odometry",), ("controller",), ("markers", "--file", str(tmp_path / "markers.jsonl"))):
+    """Four readers asking 6000 rows in a loop through a closed-loop lap: the sim's reader
+    thread keeps to its share of a core (read_queries.CPU_SHARE), so the sim's own thread
+    keeps the GIL; the lap completes. (The lap's time against an unflooded one is a
+    benchmark's: `wheelmesh bench --only reads`.)"""
+    sim = mesh.start_sim()
+    for service, *args in (("odometry",), ("controller", "--mode", "closed-loop"),
+                           ("markers", "--file", str(tmp_path / "markers.jsonl"))):
         mesh.start(service, *args)
     mesh.wait_until_answering("sim", "odometry", "controller", "markers")
     done, answered, busy = threading.Event(), [0], [0]
@@ -87,20 +95,32 @@ def test_history_readers_in_a_loop_cost_themselves_not_the_clock(mesh: LocalMesh
             except RequestError as exc:
                 busy[0] += "busy" in str(exc)
 
-    readers = [threading.Thread(target=read_in_a_loop) for _ in range(2)]
+    readers = [threading.Thread(target=read_in_a_loop) for _ in range(4)]
     for reader in readers:
         reader.start()
-    started = time.monotonic()
+    started, cpu_before = time.monotonic(), reader_cpu_s(sim.proc.pid)
     try:
         mission = run_cli("mission", "boxes", "--laps", "1", "--connect", mesh.endpoint, "--run-dir", str(tmp_path))
+        wall, cpu = time.monotonic() - started, reader_cpu_s(sim.proc.pid) - cpu_before
     finally:
         done.set()
         for reader in readers:
             reader.join()
     assert mission.returncode == 0, mission.stderr[-2000:]
     assert answered[0] > 0
-    print(f"one lap with two history readers in a loop: {time.monotonic() - started:.1f} s; {answered[0]} "
-          f"replies of up to 6000 rows, {busy[0]} answered busy")
+    share = cpu / wall
+    assert share < 3 * CPU_SHARE, f"the sim's reader thread took {share:.0%} of a core"
+    print(f"one lap with four history readers in a loop: {wall:.1f} s; {answered[0]} replies of up to 6000 rows, "
+          f"{busy[0]} answered busy; the sim's reader thread took {share:.1%} of a core")
+
+
+def reader_cpu_s(pid: int) -> float:
+    """The CPU seconds of a process's `sim-reads` thread so far."""
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        if (task / "comm").read_text().strip() == "sim-reads":
+            fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    raise AssertionError(f"process {pid} has no sim-reads thread")
 
 
 def test_a_pause_that_never_ends_is_dropped_after_its_bound(mesh: LocalMesh):

@@ -154,7 +154,8 @@ class OdometryService(Node):
         self.subscribe_keyed(keys.lockstep_state, StateBatch, self._route_state)
         self.serve(keys.odom_reset, ResetRequest, self._reset)
         self.serve_read(keys.odom_pose, None, self._pose)
-        self.serve_read(keys.odom_history, HistoryRequest, self.history.answer, rows=lambda batch: len(batch.stamp_ns))
+        self.serve_read(keys.odom_history, HistoryRequest, self.history.answer, rows=lambda batch: len(batch.stamp_ns),
+                        estimate=self.history.rows_after)
         self.serve_stats()
         g = params.geometry
         self.log.info("geometry: radius_left %.5f m, radius_right %.5f m, separation %.5f m (%s); "

@@ -11,6 +11,7 @@ got its history in some starts and not in others, with peers and with clients.)
 
 from __future__ import annotations
 
+import bisect
 import logging
 import threading
 import time
@@ -19,11 +20,13 @@ from collections import deque
 import msgspec
 
 from shared.contract.messages import HistoryRequest, OdometryBatch, StateBatch, rows_after
-from shared.mesh.bus import BadRequest, Bus, RequestError
+from shared.mesh.bus import BadRequest, Bus, RequestError, encode
 from shared.mesh.session import Interrupted
 
 HISTORY_ROWS = 36_000  # rows kept: 600 s of sim time at 60 Hz, about 4 MB encoded
 MAX_ROWS_PER_REPLY = 6_000
+CHUNK_ROWS = 600  # batches kept are merged into chunks of up to this many rows, once, by the reader
+MERGED_PER_ANSWER = 6_000  # rows merged before one reply at most: a first reply after a long run stays short
 RETRY_FIRST_S, RETRY_MAX_S = 0.25, 4.0
 log = logging.getLogger("wheelmesh.history")
 
@@ -33,7 +36,12 @@ class BatchHistory:
     oldest go once more than `capacity` rows are kept. A batch can be a single row
     (a sim that waits every tick), so the bound is in rows, and the batches are kept
     encoded (about 110 bytes per row of state) and decoded only to answer. `answer` may
-    run on another thread than `add` (shared/mesh/read_queries.py)."""
+    run on another thread than `add` (shared/mesh/read_queries.py).
+
+    A reply decodes every batch it spans: 6000 one-row batches (a closed loop's) took
+    about 60 ms of the sim's CPU, 30-row ones 10 ms. So the answering side merges runs
+    of small batches into chunks of up to CHUNK_ROWS rows as it answers (each row once;
+    `add`, on the publisher's thread, only appends), and a reply then decodes ten chunks."""
 
     def __init__(self, batch_type: type[StateBatch | OdometryBatch], capacity: int = HISTORY_ROWS):
         self.decoder = msgspec.msgpack.Decoder(batch_type)
@@ -52,20 +60,71 @@ class BatchHistory:
     def answer(self, request: HistoryRequest) -> StateBatch | OdometryBatch:
         if not 1 <= request.max_rows <= MAX_ROWS_PER_REPLY:
             raise BadRequest(f"max_rows must be between 1 and {MAX_ROWS_PER_REPLY}, got {request.max_rows}")
+        self.compact()
         with self._lock:
             batches = list(self.batches)  # about 1,200 references: the lock is held for microseconds
         if not batches:
             raise BadRequest("nothing published yet")
-        wanted, rows = [], 0
-        for newest, count, payload in batches:
-            if newest > request.after_stamp_ns:
-                wanted.append(self.decoder.decode(payload))
-                rows += count
+        wanted, rows, counted_to = [], 0, request.after_stamp_ns
+        for newest, _count, payload in batches:
+            if newest > counted_to:
+                batch = self.decoder.decode(payload)
+                wanted.append(batch)
+                rows += len(batch.stamp_ns) - bisect.bisect_right(batch.stamp_ns, counted_to)  # each stamp once
+                counted_to = newest
                 if rows >= request.max_rows:
                     break
         if not wanted:  # nothing after: an empty batch of the stream's type
             wanted = [self.decoder.decode(batches[-1][2])]
         return rows_after(wanted, request.after_stamp_ns, request.max_rows)
+
+    def rows_after(self, request: HistoryRequest) -> int:
+        """About how many rows `answer(request)` will hold (what the index says, undecoded)."""
+        rows = 0
+        with self._lock:
+            for newest, count, _ in reversed(self.batches):
+                if newest <= request.after_stamp_ns or rows >= request.max_rows:
+                    break
+                rows += count
+        return min(rows, request.max_rows)
+
+    def compact(self) -> None:
+        """Merge each run of consecutive batches that fits in CHUNK_ROWS into one. The
+        merging is done outside the lock; a run the publisher dropped meanwhile (the
+        oldest go) is left alone."""
+        with self._lock:
+            batches = list(self.batches)
+        budget = MERGED_PER_ANSWER
+        for run in _runs_to_merge(batches):
+            if budget <= 0:
+                return
+            budget -= sum(count for _, count, _ in run)
+            merged = rows_after([self.decoder.decode(payload) for _, _, payload in run], -1, CHUNK_ROWS)
+            chunk = (merged.stamp_ns[-1], len(merged.stamp_ns), encode(merged))
+            with self._lock:
+                entries = list(self.batches)
+                try:
+                    start = entries.index(run[0])
+                except ValueError:
+                    continue  # dropped as the oldest meanwhile
+                entries[start:start + len(run)] = [chunk]
+                self.batches = deque(entries)
+                self.rows -= sum(count for _, count, _ in run) - chunk[1]  # a repeated row goes
+
+
+def _runs_to_merge(batches: list[tuple[int, int, bytes]]) -> list[list[tuple[int, int, bytes]]]:
+    """Runs of two or more consecutive batches whose rows fit in one chunk."""
+    runs, run, rows = [], [], 0
+    for entry in batches:
+        if run and rows + entry[1] > CHUNK_ROWS:
+            if len(run) > 1:
+                runs.append(run)
+            run, rows = [], 0
+        run.append(entry)
+        rows += entry[1]
+    if len(run) > 1 and rows >= CHUNK_ROWS // 2:  # the newest run grows: merged once it is half full
+        runs.append(run)
+    return runs
 
 
 def fetch_history(bus: Bus, key: str, batch_type: type, after_stamp_ns: int, before_stamp_ns: int | None = None,

@@ -157,10 +157,10 @@ class Node:
         self.bus.serve(key, request_type, handler, self.inbox, deferred=deferred)
 
     def serve_read(self, key: str, request_type: type[Message] | None, handler: Callable[[Any], Message], *,
-                   rows: Callable[[Message], int] | None = None) -> None:
+                   rows: Callable[[Message], int] | None = None, estimate: Callable[[Any], int] | None = None) -> None:
         """Answer a read-only query off the node's thread, at a bounded cost (see
         shared/mesh/read_queries.py); `handler` must read the node's state whole."""
-        self.reads.serve(key, request_type, handler, rows=rows)
+        self.reads.serve(key, request_type, handler, rows=rows, estimate=estimate)
 
     def on(self, event_type: type, handler: Callable[[Any], None]) -> None:
         """`handler(event)` for events of exactly `event_type` put into the inbox."""
@@ -188,6 +188,7 @@ class Node:
         except Interrupted as exc:
             self.log.info("%s", exc)
         self.on_stop()
+        self.reads.join()  # a reply under way ends before the session closes under it
 
     def after_event(self) -> None:
         """Work that follows events (a pending tick, deferred replies); none by default."""

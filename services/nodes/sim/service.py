@@ -268,7 +268,8 @@ class Simulator(Node):
             self.subscribe_keyed(k.lockstep_horizons, Horizon, self._on_horizon)
             # Reads off the physics thread (they cost their askers, not the clock); a reset on it.
             self.serve_read(k.sim_info, None, lambda _request, robot=robot: self._info(robot))
-            self.serve_read(k.sim_history, HistoryRequest, robot.history.answer, rows=_rows)
+            self.serve_read(k.sim_history, HistoryRequest, robot.history.answer, rows=_rows,
+                            estimate=robot.history.rows_after)
             self.serve_read(k.stats(self.name), None, self._stats)
             self.serve(k.sim_reset, ResetRequest, lambda request, robot=robot: self._reset(robot, request))
             bus.watch_tokens(k.lockstep_participants, lambda key, alive, robot=robot: self.inbox.put(

@@ -14,7 +14,8 @@ and its printer:
 - `fleet`: one lap of 1 to 8 robots in one world;
 - `ros2`: the ROS 2 bridge's added latency and losses;
 - `sim_tick`: the sim's own Python per tick beside PyBullet's step, in one process;
-- `hosts`: laps across three emulated hosts against delay and loss (as root).
+- `hosts`: laps across three emulated hosts against delay and loss (as root);
+- `reads`: a closed-loop lap alone and beside a reader flooding `sim/history`.
 
 Every flag is checked before the first run; `--only SECTION` runs some; each section's
 figures are written to bench.json as it finishes, so a late failure loses nothing. Not
@@ -37,6 +38,7 @@ from services.tools.bench import (
     messaging,
     odometry,
     overhead,
+    reads,
     ros2,
     secure,
     sim_tick,
@@ -49,6 +51,7 @@ from services.tools.bench.meshes import Machine, machine
 from services.tools.bench.messaging import Messaging
 from services.tools.bench.odometry import OdometryAccuracy
 from services.tools.bench.overhead import FailedRun, Growth, OverheadRun
+from services.tools.bench.reads import ReadFlood
 from services.tools.bench.ros2 import Ros2Bridge
 from services.tools.bench.secure import SecureAgainstPlain
 from services.tools.bench.sim_tick import SimTick
@@ -57,7 +60,7 @@ from shared.core.goal_executor import CLOSED_LOOP, OPEN_LOOP
 from shared.mesh.node import ConfigError
 
 SECTIONS = ("messaging", "overhead", "placement", "odometry", "secure", "calibration_noise", "consistency", "fleet",
-            "ros2", "sim_tick", "hosts")
+            "ros2", "sim_tick", "hosts", "reads")
 
 
 class BenchResults(msgspec.Struct, omit_defaults=True):
@@ -76,6 +79,7 @@ class BenchResults(msgspec.Struct, omit_defaults=True):
     ros2: Ros2Bridge | None = None
     sim_tick: SimTick | None = None
     hosts: Hosts | None = None
+    reads: ReadFlood | None = None
 
 
 class Plan(msgspec.Struct, frozen=True):
@@ -223,6 +227,11 @@ def _hosts(plan: Plan, results: BenchResults) -> None:
     hosts.print_hosts(results.hosts)
 
 
+def _reads(plan: Plan, results: BenchResults) -> None:
+    results.reads = reads.measure()
+    reads.print_reads(results.reads)
+
+
 def run(args: argparse.Namespace) -> int:
     plan = plan_from(args)
     results = BenchResults(machine=machine())
@@ -233,7 +242,7 @@ def run(args: argparse.Namespace) -> int:
     sections = {"messaging": _messaging, "overhead": _overhead, "placement": _placement, "odometry": _odometry,
                 "secure": _secure, "calibration_noise": _calibration_noise,
                 "consistency": lambda p, r: _consistency(p, r, keep), "fleet": _fleet, "ros2": _ros2,
-                "sim_tick": _sim_tick, "hosts": _hosts}
+                "sim_tick": _sim_tick, "hosts": _hosts, "reads": _reads}
     print(f"machine: {results.machine.cpu}, {results.machine.cores} cores", flush=True)
     for name in plan.sections:
         sections[name](plan, results)
