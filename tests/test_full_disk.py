@@ -108,11 +108,16 @@ def test_markers_and_a_mission_on_a_full_disk_drive_on_and_name_it(mesh: LocalMe
     assert verify(small_disk / "mission.rrd").returncode == 0  # what was whole, and a footer
 
 
+# Zenoh's own warning, at any session's opening on a loaded machine (gossip had not linked
+# every peer within its scouting delay): nothing to do with the disk.
+SESSION_OPENING = "Scouting delay elapsed before start conditions are met"
+
+
 def not_info(output: str) -> list[str]:
     """A service's lines that are not its own INFO lines, its time stamps taken off: its
     errors, warnings (the SDK's among them) and any traceback."""
     lines = (re.sub(r"^\d{4}-\d\d-\d\d [\d:,]+ ", "", line) for line in output.splitlines())
-    return [line for line in lines if not line.startswith("INFO ")]
+    return [line for line in lines if not line.startswith("INFO ") and SESSION_OPENING not in line]
 
 
 def test_a_recorder_started_on_a_full_disk_says_so_in_one_line_and_runs_on(mesh: LocalMesh, small_disk: Path):
