@@ -77,6 +77,7 @@ class ReachWatch:
         self.probes = 0  # probes opened since every peer the hub links was last linked here
         self.next_probe = 0.0
         self._lock = threading.Lock()
+        self._probing = threading.Event()  # a probe is open
         _WATCHES.add(self)
 
     def start(self) -> None:
@@ -97,8 +98,11 @@ class ReachWatch:
         now = time.monotonic() if now is None else now
         self.compare(hub_peers, mine, now)
         unlinked = self.repair_due(now)
-        if unlinked and self.probe_config is not None:
-            self._probe(unlinked)
+        if unlinked and self.probe_config is not None and not self._probing.is_set():
+            # On a thread of its own: opening it can wait on peers it cannot reach, and the
+            # checks (and their warning) go on meanwhile.
+            self._probing.set()
+            threading.Thread(target=self._probe, args=(unlinked,), name="zenoh-reach-probe", daemon=True).start()
 
     def repair_due(self, now: float) -> list[str]:
         """The peers missed for `REPAIR_AFTER_S` if a probe is due now (backing off while
@@ -122,7 +126,12 @@ class ReachWatch:
         config.insert_json5("adminspace/enabled", "false")
         log.info("no link to peer(s) %s for %g s or more: a gossip probe hands them this peer's address again",
                  " ".join(zid[:8] for zid in unlinked), REPAIR_AFTER_S)
-        probe = zenoh.open(config)
+        try:
+            probe = zenoh.open(config)
+        except Exception as exc:  # noqa: BLE001  (zenoh's own error: the next check tries again)
+            log.debug("the gossip probe did not open: %s", exc)
+            self._probing.clear()
+            return
         try:
             deadline = time.monotonic() + PROBE_LINGER_S
             wanted = {self.me, *unlinked}
@@ -133,6 +142,7 @@ class ReachWatch:
                 time.sleep(0.05)
         finally:
             probe.close()
+            self._probing.clear()
 
     def compare(self, hub_peers: dict[str, str], mine: set[str], now: float) -> None:
         missing = {zid: host for zid, host in hub_peers.items() if zid != self.me and zid not in mine}
