@@ -55,10 +55,8 @@ class ReadQueries:
         # (estimated rows, arrival, query): the small first, so that a catch-up of a few
         # rows or a stats query never waits behind a flood of whole-history reads
         self._queue: queue.PriorityQueue[tuple[int, int, QueryEvent]] = queue.PriorityQueue()
-        self._tokens = float(BURST_ROWS)
-        self._refilled = time.monotonic()
-        self._cpu_tokens = CPU_BURST_S
-        self._cpu_refilled = time.monotonic()
+        self._rows = TokenBucket(ROWS_PER_S, BURST_ROWS)
+        self._cpu = TokenBucket(CPU_SHARE, CPU_BURST_S)
         self._thread: threading.Thread | None = None
 
     def serve(self, key: str, request_type: type[Message] | None, handler: Callable[[Any], Message], *,
@@ -98,39 +96,46 @@ class ReadQueries:
                 rows, _, event = self._queue.get(timeout=POLL_S)
             except queue.Empty:
                 continue
-            self._wait_for_cpu(-SMALL_CREDIT_S if rows <= SMALL_ROWS else 0.0)
+            # A small query may be answered on credit, a large one only out of what is saved.
+            self.stop.wait(self._cpu.wait_for(-SMALL_CREDIT_S if rows <= SMALL_ROWS else 0.0))
             started = time.thread_time()
             try:
                 event.answer()
             except Exception:  # the session closed under a reply at shutdown: nothing to answer
                 if not self.stop.is_set():
                     raise
-            self._spend_cpu(time.thread_time() - started)
-
-    def _refill_cpu(self) -> None:
-        now = time.monotonic()
-        self._cpu_tokens = min(CPU_BURST_S, self._cpu_tokens + (now - self._cpu_refilled) * CPU_SHARE)
-        self._cpu_refilled = now
-
-    def _wait_for_cpu(self, floor: float) -> None:
-        """Wait until this thread's CPU share is back to `floor` (a small query may be
-        answered on credit, a large one only out of what is saved)."""
-        self._refill_cpu()
-        if self._cpu_tokens < floor:
-            self.stop.wait((floor - self._cpu_tokens) / CPU_SHARE)
-
-    def _spend_cpu(self, seconds: float) -> None:
-        self._refill_cpu()
-        self._cpu_tokens -= seconds
+            self._cpu.spend(time.thread_time() - started)
 
     def _spend(self, rows: int) -> None:
         """Take `rows` from the budget; wait here (the asker's time) while it is overdrawn."""
+        self._rows.spend(rows)
+        if self._thread is not None:
+            self.stop.wait(self._rows.wait_for(0.0))
+
+
+class TokenBucket:
+    """A budget of `rate` a wall second, at most `burst` saved up; it may be overdrawn
+    (a spend is what was used, known only after), and is then paid back by waiting."""
+
+    def __init__(self, rate: float, burst: float):
+        self.rate = rate
+        self.burst = burst
+        self._tokens = float(burst)
+        self._refilled = time.monotonic()
+
+    def spend(self, amount: float) -> None:
+        self._refill()
+        self._tokens -= amount
+
+    def wait_for(self, floor: float) -> float:
+        """The wall seconds until the budget is back to `floor` (0 if it is there)."""
+        self._refill()
+        return max(0.0, (floor - self._tokens) / self.rate)
+
+    def _refill(self) -> None:
         now = time.monotonic()
-        self._tokens = min(BURST_ROWS, self._tokens + (now - self._refilled) * ROWS_PER_S)
+        self._tokens = min(self.burst, self._tokens + (now - self._refilled) * self.rate)
         self._refilled = now
-        self._tokens -= rows
-        if self._tokens < 0 and self._thread is not None:
-            self.stop.wait(-self._tokens / ROWS_PER_S)
 
 
 def _name_os_thread(name: str) -> None:
