@@ -77,6 +77,7 @@ class BenchResults(msgspec.Struct, omit_defaults=True):
     consistency_calibrated: Consistency | None = None
     fleet: list[FleetRun] | None = None
     ros2: Ros2Bridge | None = None
+    ros2_skipped: str | None = None
     sim_tick: SimTick | None = None
     hosts: Hosts | None = None
     reads: ReadFlood | None = None
@@ -213,6 +214,11 @@ def _fleet(plan: Plan, results: BenchResults) -> None:
 
 
 def _ros2(plan: Plan, results: BenchResults) -> None:
+    results.ros2_skipped = ros2.unavailable_reason()
+    if results.ros2_skipped is not None:
+        print(f"\nROS 2 bridge\n  skipped: {results.ros2_skipped}; to include it: uv sync --inexact --extra ros2 "
+              "--extra ros2-build (README, ROS 2)", flush=True)
+        return
     results.ros2 = ros2.measure(plan.ros2_laps)
     ros2.print_ros2(results.ros2)
 

@@ -47,6 +47,18 @@ class Ros2Bridge(msgspec.Struct):
     cpu_us_per_tick: dict[str, float]
 
 
+def unavailable_reason() -> str | None:
+    """Why the bridge cannot run here (the ros2 extra not installed), or None. Asked of a
+    Python of its own, as the bridge would import it: the ROS wheels set up their
+    libraries when Python starts."""
+    found = subprocess.run([sys.executable, "-c", "import services.nodes.ros2_bridge.ros_side"], cwd=REPO,
+                           capture_output=True, text=True, timeout=120)
+    if found.returncode == 0:
+        return None
+    lines = found.stderr.strip().splitlines()
+    return f"the ros2 extra is not installed ({lines[-1] if lines else f'exit {found.returncode}'})"
+
+
 def measure(laps: int) -> Ros2Bridge:
     (seen, at_60_hz), _cpu, _ = _on_a_paced_mesh(1.0, _zenoh_receive_times)
     latency = added_latency(seen, at_60_hz["/clock"])
