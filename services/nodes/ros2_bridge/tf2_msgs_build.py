@@ -14,6 +14,7 @@ import os
 import shutil
 import subprocess
 import sys
+import sysconfig
 import tempfile
 from pathlib import Path
 
@@ -47,4 +48,14 @@ def build_tf2_msgs(prefix: Path = Path(sys.prefix)) -> str:
                 lines = [line for line in (done.stdout + done.stderr).splitlines() if line.strip()]
                 hint = "; is the ros2-build extra installed (uv sync --extra ros2 --extra ros2-build)?"
                 raise BuildFailed(f"tf2_msgs: `{' '.join(step[:2])}` failed: {lines[-1] if lines else '?'}{hint}")
+    _untracked_by_uv(prefix)
     return f"built tf2_msgs (TFMessage) into {prefix}: the bridge publishes /tf"
+
+
+def _untracked_by_uv(prefix: Path) -> None:
+    """Remove the egg-info the install wrote: uv takes it for a package the lock does not
+    name, and an exact `uv sync --extra ros2` would then delete tf2_msgs again (the build
+    is nobody's package; its files stay until the venv goes)."""
+    site = Path(sysconfig.get_paths(vars={"base": str(prefix), "platbase": str(prefix)})["purelib"])
+    for egg_info in site.glob("tf2_msgs-*.egg-info"):
+        shutil.rmtree(egg_info)
