@@ -693,6 +693,35 @@ def test_the_bridge_holds_wheel_rates_stops_a_twist_after_its_timeout_and_stream
     assert [f["pose"]["pose"]["position"]["x"] for f in side.published["/odom"]] == [0.5, 0.5]
 
 
+def test_the_bridge_describes_the_robot_once_per_sim_run_as_the_urdf_places_its_links(bus):
+    """/robot_description (the URDF, nominal geometry) and /tf_static (base_link to each
+    other link at its joint's origin) once the sim tells its geometry, again for a new run."""
+    import xml.etree.ElementTree as ET
+
+    bridge = Ros2Bridge(bus, KEYS, threading.Event())
+    side = RecordingSide()
+    bridge.attach(side)
+    for tick in range(3):
+        bus.put(KEYS.state, state([tick]))
+        bridge.handle_pending()
+    assert len(side.published["/robot_description"]) == 1 and len(side.published["/tf_static"]) == 1
+    robot = ET.fromstring(side.published["/robot_description"][0]["data"])
+    joints = {j.find("child").get("link"): [float(v) for v in j.find("origin").get("xyz").split()]
+              for j in robot.iter("joint")}
+    statics = side.published["/tf_static"][0]["transforms"]
+    assert {t["child_frame_id"] for t in statics} == set(joints) == {"left_wheel", "right_wheel", "caster"}
+    for t in statics:
+        offset = t["transform"]["translation"]
+        assert t["header"]["frame_id"] == "base_link"
+        assert [offset["x"], offset["y"], offset["z"]] == joints[t["child_frame_id"]]
+    assert joints["left_wheel"][1] == 0.16  # half the nominal separation
+    first_run = bus.responders[KEYS.sim_info](None)
+    bus.responders[KEYS.sim_info] = lambda _request: msgspec.structs.replace(first_run, epoch=7)
+    bus.put(KEYS.state, state([0], epoch=7))  # a new sim run
+    bridge.handle_pending()
+    assert len(side.published["/robot_description"]) == 2
+
+
 def test_a_twist_is_scaled_to_the_wheel_limit_keeping_its_curvature():
     left, right = limited_wheel_rates(WheelGeometry(0.05, 0.05, 0.32), 2.0, 1.0, 20.0)
     assert max(abs(left), abs(right)) == pytest.approx(20.0)

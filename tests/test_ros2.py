@@ -10,6 +10,7 @@ import os
 import random
 import subprocess
 import sys
+import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import pytest
@@ -104,6 +105,14 @@ def test_a_ros2_subscriber_gets_clock_joints_and_the_mesh_odometry_to_the_bit(me
             assert (tf["x"], tf["y"], tf["qz"], tf["qw"]) == (ros["x"], ros["y"], ros["qz"], ros["qw"])
     truth = lines(received, "/ground_truth")
     assert truth and truth[-1]["frame"] == "world"
+    # The robot itself, latched (the probe subscribed after the bridge published): the URDF
+    # and base_link to each of its other links where the URDF's joints place them.
+    [description] = lines(received, "/robot_description")
+    joints = {joint.find("child").get("link"): [float(v) for v in joint.find("origin").get("xyz").split()]
+              for joint in ET.fromstring(description["urdf"]).iter("joint")}
+    statics = {row["child"]: row for row in lines(received, "/tf_static")}
+    assert set(statics) == set(joints) == {"left_wheel", "right_wheel", "caster"}
+    assert all(row["parent"] == "base_link" and row["xyz"] == joints[link] for link, row in statics.items())
 
 
 def test_a_seed_style_ros2_controller_drives_a_lap_with_a_marker_after_each_drive(mesh: LocalMesh, ros_env):

@@ -14,16 +14,24 @@ CASTER_X = -0.18
 TYRE_WIDTH = 0.025
 
 
+def link_origins(radius_left: float, radius_right: float, separation: float) -> dict[str, tuple[float, float, float]]:
+    """Where each link hangs from base_link (its joint's origin, m): the URDF's and the ROS
+    bridge's /tf_static, from one place."""
+    mean_radius = (radius_left + radius_right) / 2.0
+    return {"left_wheel": (0.0, separation / 2.0, radius_left - mean_radius),  # each wheel's lowest point on the ground
+            "right_wheel": (0.0, -separation / 2.0, radius_right - mean_radius),
+            "caster": (CASTER_X, 0.0, -mean_radius + CASTER_RADIUS)}
+
+
 def robot_urdf(radius_left: float, radius_right: float, separation: float, *, chassis_mass: float = 2.0,
                wheel_mass: float = 0.2, name: str = "diffbot",
                body_rgba: str = "0.2 0.45 0.8 1") -> str:
     """URDF of the robot; base_link sits on the wheel axle, mid-way between the wheels."""
-    mean_radius = (radius_left + radius_right) / 2.0
     cx, cy, cz = CHASSIS_SIZE
-    caster_z = -mean_radius + CASTER_RADIUS
+    origins = link_origins(radius_left, radius_right, separation)
 
-    def wheel(side: str, y: float, radius: float) -> str:
-        z = radius - mean_radius  # each wheel's lowest point on the ground
+    def wheel(side: str, radius: float) -> str:
+        x, y, z = origins[f"{side}_wheel"]
         return f"""
   <link name="{side}_wheel">
     <inertial><mass value="{wheel_mass}"/>
@@ -37,11 +45,12 @@ def robot_urdf(radius_left: float, radius_right: float, separation: float, *, ch
   </link>
   <joint name="{side}_wheel_joint" type="continuous">
     <parent link="base_link"/><child link="{side}_wheel"/>
-    <origin xyz="0 {y} {z}"/><axis xyz="0 1 0"/>
+    <origin xyz="{x} {y} {z}"/><axis xyz="0 1 0"/>
   </joint>"""
 
-    left = wheel("left", separation / 2.0, radius_left)
-    right = wheel("right", -separation / 2.0, radius_right)
+    left = wheel("left", radius_left)
+    right = wheel("right", radius_right)
+    caster_x, caster_y, caster_z = origins["caster"]
     return f"""<?xml version="1.0"?>
 <robot name="{name}">
   <link name="base_link">
@@ -59,7 +68,7 @@ def robot_urdf(radius_left: float, radius_right: float, separation: float, *, ch
     <collision><geometry><sphere radius="{CASTER_RADIUS}"/></geometry></collision>
   </link>
   <joint name="caster_joint" type="fixed">
-    <parent link="base_link"/><child link="caster"/><origin xyz="{CASTER_X} 0 {caster_z}"/>
+    <parent link="base_link"/><child link="caster"/><origin xyz="{caster_x} {caster_y} {caster_z}"/>
   </joint>{left}{right}
 </robot>
 """

@@ -13,7 +13,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from shared.contract.messages import BASE_FRAME, ODOM_FRAME, Marker, Odometry, Transform, yaw_to_quaternion
+from shared.contract.messages import (
+    BASE_FRAME,
+    ODOM_FRAME,
+    Marker,
+    Odometry,
+    SimInfo,
+    Transform,
+    yaw_to_quaternion,
+)
+from shared.contract.robot_model import link_origins, robot_urdf
 
 WORLD_FRAME = "world"
 JOINTS = ("left_wheel_joint", "right_wheel_joint")
@@ -36,8 +45,13 @@ MARKERS = Topic("/markers", "visualization_msgs/msg/MarkerArray",
 LEFT_WHEEL = Topic("left_wheel_cmd_vel", "std_msgs/msg/Float64", "reliable, depth 10; rad/s, held until the next")
 RIGHT_WHEEL = Topic("right_wheel_cmd_vel", "std_msgs/msg/Float64", "reliable, depth 10; rad/s, held until the next")
 CMD_VEL = Topic("/cmd_vel", "geometry_msgs/msg/Twist", "reliable, depth 10; stops after 0.5 s of sim time without one")
+ROBOT_DESCRIPTION = Topic("/robot_description", "std_msgs/msg/String",
+                          "reliable, transient local, depth 1: the URDF, nominal geometry, again at a new sim run")
+TF_STATIC = Topic("/tf_static", "tf2_msgs/msg/TFMessage",
+                  "reliable, transient local, depth 1: base_link to each wheel and the caster, as the URDF places them")
 MARK_POSITION = Topic("/mark_position", "std_srvs/srv/Empty", "a service: a marker at that moment")
-PUBLISHED = (CLOCK, JOINT_STATES, ODOM, TF, GROUND_TRUTH, MARKERS)
+PUBLISHED = (CLOCK, JOINT_STATES, ODOM, TF, GROUND_TRUTH, MARKERS)  # the streams (and a bag's topics)
+DESCRIBED = (ROBOT_DESCRIPTION, TF_STATIC)  # the robot itself, once per sim run: RViz and Foxglove draw it
 SUBSCRIBED = (LEFT_WHEEL, RIGHT_WHEEL, CMD_VEL)
 CMD_VEL_TIMEOUT_NS = 500_000_000  # as diff_drive_controller's cmd_vel_timeout, in sim time
 
@@ -90,6 +104,24 @@ def odom_transform(row: Odometry) -> dict:
     return {"header": header(row.stamp_ns, ODOM_FRAME), "child_frame_id": BASE_FRAME,
             "transform": {"translation": {"x": row.x, "y": row.y, "z": 0.0},
                           "rotation": {"x": qx, "y": qy, "z": qz, "w": qw}}}
+
+
+def robot_description(info: SimInfo) -> dict:
+    """The sim's URDF with the nominal geometry (the true one is the sim's secret), as the
+    Rerun recorder draws it."""
+    nominal = info.nominal
+    return {"data": robot_urdf(nominal.radius, nominal.radius, nominal.separation)}
+
+
+def static_transforms(info: SimInfo, stamp_ns: int) -> dict:
+    """base_link to each of the URDF's other links at its joint's origin (the wheels turn
+    about y; /joint_states gives their angles, robot_state_publisher-style tools turn them)."""
+    nominal = info.nominal
+    origins = link_origins(nominal.radius, nominal.radius, nominal.separation)
+    return tf_message([{"header": header(stamp_ns, BASE_FRAME), "child_frame_id": link,
+                        "transform": {"translation": {"x": x, "y": y, "z": z},
+                                      "rotation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}}
+                       for link, (x, y, z) in origins.items()])
 
 
 def tf_message(transforms: list[dict]) -> dict:

@@ -1,4 +1,5 @@
-"""A plain rclpy node: subscribes /clock, /joint_states, /odom, /tf, /ground_truth and /markers,
+"""A plain rclpy node: subscribes /clock, /joint_states, /odom, /tf, /ground_truth, /markers,
+/robot_description and /tf_static,
 optionally drives (`--wheels L,R` for a while, or `--cmd-vel V,SECONDS` on sim time), and
 writes what it received as JSON lines to the file given. No wheelmesh import."""
 
@@ -14,7 +15,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64
+from std_msgs.msg import Float64, String
 from tf2_msgs.msg import TFMessage
 from visualization_msgs.msg import MarkerArray
 
@@ -64,6 +65,16 @@ def main():
     latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
     node.create_subscription(MarkerArray, "/markers", lambda m: out.write(json.dumps(
         {"topic": "/markers", "count": len(m.markers)}) + "\n"), latched)
+    node.create_subscription(String, "/robot_description", lambda m: out.write(json.dumps(
+        {"topic": "/robot_description", "urdf": m.data}) + "\n"), latched)
+
+    def static_transforms(m):
+        for t in m.transforms:
+            offset = t.transform.translation
+            out.write(json.dumps({"topic": "/tf_static", "parent": t.header.frame_id, "child": t.child_frame_id,
+                                  "xyz": [offset.x, offset.y, offset.z]}) + "\n")
+
+    node.create_subscription(TFMessage, "/tf_static", static_transforms, latched)
     left = node.create_publisher(Float64, "left_wheel_cmd_vel", 10)
     right = node.create_publisher(Float64, "right_wheel_cmd_vel", 10)
     twist = node.create_publisher(Twist, "/cmd_vel", 10)

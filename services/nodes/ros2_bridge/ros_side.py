@@ -23,7 +23,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64
+from std_msgs.msg import Float64, String
 from std_srvs.srv import Empty
 from visualization_msgs.msg import Marker, MarkerArray
 
@@ -72,9 +72,11 @@ class RosSide:
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         types = {ros.CLOCK: (Clock, per_tick), ros.JOINT_STATES: (JointState, per_tick), ros.ODOM: (Odometry, per_tick),
-                 ros.GROUND_TRUTH: (Odometry, per_tick), ros.MARKERS: (MarkerArray, latched)}
+                 ros.GROUND_TRUTH: (Odometry, per_tick), ros.MARKERS: (MarkerArray, latched),
+                 ros.ROBOT_DESCRIPTION: (String, latched)}
         if TFMessage is not None:
             types[ros.TF] = (TFMessage, per_tick)
+            types[ros.TF_STATIC] = (TFMessage, latched)
         else:
             log.warning("tf2_msgs is not installed (it has no wheel): no /tf; odom -> base_link is in /odom")
         self.types = {topic.name: message_type for topic, (message_type, _qos) in types.items()}

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import threading
+import time
 from dataclasses import dataclass
 
 from shared.contract import ros2_topics as ros
@@ -49,6 +50,7 @@ from shared.mesh.bus import Bus, RequestError
 from shared.mesh.node import ConfigError, Node, ServiceContext, add_service_arguments
 
 MARK_TIMEOUT_S = 15.0  # wall s: the marker recorder waits up to 10 s for the poses of a stamp
+DESCRIBE_RETRY_S = 1.0
 INSTALL_HINT = "the ROS 2 bridge needs the ros2 extra: uv sync --extra ros2"
 
 
@@ -115,6 +117,8 @@ class Ros2Bridge(Node):
         self.newest_ns = -1  # the newest tick the sim has published (read by the ROS thread's marks)
         self.epoch: int | None = None
         self.newest_odom_ns = -1
+        self.described: int | None = None  # the sim run whose robot /robot_description and /tf_static show
+        self.describe_after = 0.0  # monotonic s: sim/info is asked again after this, not at every batch
         self.held = [0.0, 0.0]  # the wheel rates ROS asked for last
         self.driving = False  # a rate is held (sent again each batch)
         self.twist_until_ns: int | None = None  # /cmd_vel: the rates stop at this sim time
@@ -179,6 +183,8 @@ class Ros2Bridge(Node):
         if batch.epoch != self.epoch:
             self.epoch, self.newest_ns, self.geometry = batch.epoch, -1, None
         side = self.side
+        if side is not None and self.described != batch.epoch:
+            self._describe(side, batch)
         for i, stamp in enumerate(batch.stamp_ns):
             if stamp <= self.newest_ns:
                 continue  # published again by a waiting sim
@@ -194,6 +200,20 @@ class Ros2Bridge(Node):
             self._send()
         elif self.driving:
             self._send()  # held: the sim's command timeout must not stop it
+
+    def _describe(self, side, batch: StateBatch) -> None:
+        """The robot of this sim run on the latched topics, once the sim tells its geometry
+        (asked at most once a second while it does not answer)."""
+        if time.monotonic() < self.describe_after:
+            return
+        info = self._nominal()
+        if info is None or info.epoch != batch.epoch:
+            self.geometry = None
+            self.describe_after = time.monotonic() + DESCRIBE_RETRY_S
+            return
+        side.publish(ros.ROBOT_DESCRIPTION, ros.robot_description(info))
+        side.publish(ros.TF_STATIC, ros.static_transforms(info, batch.stamp_ns[0]))
+        self.described = batch.epoch
 
     def _on_odometry(self, batch: OdometryBatch) -> None:
         if self.side is None:
