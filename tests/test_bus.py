@@ -1,9 +1,13 @@
 """The typed bus on one real Zenoh session (its samples delivered locally): what it counts
-per key, off every subscription's own thread, and what it drops."""
+per key, off every subscription's own thread, and what it drops; and a request answered by
+one peer process while another holds it unanswered."""
 
 from __future__ import annotations
 
 import queue
+import subprocess
+import sys
+import time
 
 import msgspec
 import pytest
@@ -12,7 +16,7 @@ from shared.contract.messages import Clock
 from shared.mesh.bus import BoundedCounter, Bus
 from shared.mesh.session import build_config, free_port, open_session
 
-from conftest import wait_for
+from conftest import REPO, wait_for
 
 
 @pytest.fixture
@@ -59,3 +63,46 @@ def test_two_subscriptions_of_one_key_count_each_sample_once_each(bus: Bus):
     bus.session.put("twice/clock", msgspec.msgpack.encode(Clock(stamp_ns=1)))
     wait_for(lambda: first.qsize() == 1 and second.qsize() == 1, timeout=5, what="both deliveries")
     assert bus.counts()[0] == {"twice/clock": 2}
+
+
+ANSWERING_PEER = """
+import sys, time
+import msgspec
+from shared.contract.messages import Clock
+from shared.mesh.session import build_config, open_session
+session = open_session(build_config(connect=[sys.argv[1]]))
+held = []
+if sys.argv[2] == "answers":
+    session.declare_queryable("race/answer", lambda query: query.reply(
+        "race/answer", msgspec.msgpack.encode(Clock(stamp_ns=7))))
+else:  # each query kept: its final reply never goes (a route whose far end never settles)
+    session.declare_queryable("race/answer", held.append)
+print("ready", flush=True)
+time.sleep(120)
+"""
+
+
+@pytest.mark.integration
+def test_a_request_gets_the_answer_at_once_while_another_route_never_ends():
+    """After a cut, a peer's query can go both to the hub, which answers within a
+    millisecond, and to a peer whose side never sends its final reply. Zenoh's default
+    consolidation held the answer until every route ended and dropped it at the timeout
+    (the odometry's catch-up failed so for 30 s); the bus takes the first answer."""
+    hub = f"tcp/127.0.0.1:{free_port()}"
+    bus = Bus(open_session(build_config(listen=[hub], connect=[])))
+    peers = [subprocess.Popen([sys.executable, "-c", ANSWERING_PEER, hub, role], cwd=REPO,
+                              stdout=subprocess.PIPE, text=True) for role in ("answers", "holds")]
+    try:
+        for peer in peers:
+            assert peer.stdout.readline().strip() == "ready"
+        wait_for(lambda: len(list(bus.session.info.peers_zid())) == 2, timeout=10, what="both peers linked")
+        time.sleep(0.5)  # their queryables declared
+        for _ in range(3):
+            started = time.monotonic()
+            assert bus.request("race/answer", None, Clock, timeout=3.0).stamp_ns == 7
+            assert time.monotonic() - started < 1.0  # not at the timeout (3 s)
+    finally:
+        for peer in peers:
+            peer.kill()
+            peer.wait()
+        bus.close()

@@ -95,19 +95,9 @@ def counted_as_missed(log: str) -> int:
     return sum(int(found) for found in re.findall(r"(\d+) lost for good on state ticks", log))
 
 
-# A known defect: after a cut of 3 s or more, a peer on b sometimes sends what it asks of
-# the sim (`sim/history`, the hub's admin space) through the peers on c instead of to the
-# hub, and the replies come back after its timeouts; the odometry gives up on its missed
-# rows and the world stays held. Seen in 2 of about 20 such laps (docs/deploy.md). Until it
-# is fixed, these cases may fail; the 1 s cut stays strict.
-ROUTED_THROUGH_ANOTHER_HOST = pytest.mark.xfail(
-    reason="after a cut, b's queries may be routed through c's peers (known defect, docs/deploy.md)", strict=False)
-
-
 @pytest.mark.parametrize(("host", "kind", "cut_s"), [
-    ("b", "both ways", 1.0), *(pytest.param(host, kind, cut_s, marks=ROUTED_THROUGH_ANOTHER_HOST) for host, kind, cut_s
-                               in [("b", "both ways", 3.0), ("b", "both ways", 5.0), ("b", "one way", 3.0),
-                                   ("c", "both ways", 5.0), ("b", "both ways", 40.0)])])
+    ("b", "both ways", 1.0), ("b", "both ways", 3.0), ("b", "both ways", 5.0), ("b", "one way", 3.0),
+    ("c", "both ways", 5.0), ("b", "both ways", 40.0)])
 def test_a_silent_cut_of_a_host_mid_lap_loses_nothing_the_mesh_still_holds(
         hosts: EmulatedHosts, uncut: HostLap, tmp_path: Path, link_reset: None, host: str, kind: str, cut_s: float):
     """b holds the odometry and the controller, c the markers and both recorders; a one-way

@@ -39,6 +39,12 @@ log = logging.getLogger("wheelmesh.bus")
 
 M = TypeVar("M", bound=Message)
 MAX_PAYLOAD_BYTES = 4 * 1024 * 1024  # the largest batch (10,000 rows) is about 1.2 MB
+# Every query's replies are delivered as they come. Zenoh's default (consolidation to the
+# latest per key) holds them until every route the query took has sent its final; after a
+# cut, a peer may send a query both to the hub and to a peer on another host whose interest
+# is not yet settled, which never sends its final: the hub's answer, there within a
+# millisecond, was then dropped at the timeout, every time, for 30 s (docs/faults.md).
+UNCONSOLIDATED = zenoh.ConsolidationMode.NONE
 MAX_ATTEMPT_GROWTH = 4  # request_when_answering waits up to 4x its first attempt's timeout for a reply
 STOP_POLL_S = 0.05  # wall s between looks at the stop event while a wait is blocked
 _encoder = msgspec.msgpack.Encoder()
@@ -395,16 +401,19 @@ class Bus:
     ) -> M:
         """Send one query and return the first reply (RequestError if none, or an error;
         Interrupted if `stop` is set meanwhile). Never call this in a Zenoh callback."""
+        error: RequestError | None = None
         for reply in self._replies(key, request, timeout):
             if reply.ok is not None:
                 try:
                     return msgspec.msgpack.decode(reply.ok.payload.to_bytes(), type=reply_type)
                 except (msgspec.DecodeError, msgspec.ValidationError) as exc:
                     raise RequestError(f"{key}: reply is not a {reply_type.__name__}: {exc}") from exc
-            if _is_late(reply.err):
-                raise NoReply(_late_text(key, timeout))
-            raise RequestError(f"{key}: {_error_text(reply.err.payload.to_bytes())}")
-        raise NoReply(_no_reply_text(key, timeout))
+            # An error may come from one of several queryables, or from a route that gave
+            # up, while another answers: the first answer wins, the first error is kept.
+            if error is None:
+                error = NoReply(_late_text(key, timeout)) if _is_late(reply.err) else RequestError(
+                    f"{key}: {_error_text(reply.err.payload.to_bytes())}")
+        raise error if error is not None else NoReply(_no_reply_text(key, timeout))
 
     def request_all(self, key: str, request: Message | None, reply_type: type[M], *,
                     timeout: float = 2.0) -> list[M]:
@@ -412,8 +421,7 @@ class Bus:
         consolidated away), once they have all answered or `timeout` passed; error replies
         and malformed ones are left out. Interrupted if `stop` is set meanwhile."""
         found = []
-        for reply in self._replies(key, request, timeout, target=zenoh.QueryTarget.ALL,
-                                   consolidation=zenoh.ConsolidationMode.NONE):
+        for reply in self._replies(key, request, timeout, target=zenoh.QueryTarget.ALL):
             if reply.ok is not None:
                 try:
                     found.append(msgspec.msgpack.decode(reply.ok.payload.to_bytes(), type=reply_type))
@@ -426,12 +434,14 @@ class Bus:
 
         They come through a queue the calling thread waits on, a little at a time, so that
         a stop request interrupts the wait (Interrupted): a plain Zenoh reply channel
-        blocks signal handlers until the query's timeout."""
+        blocks signal handlers until the query's timeout. Each reply comes as it arrives
+        (UNCONSOLIDATED)."""
         payload = encode(request) if request is not None else None
         replies: queue.SimpleQueue = queue.SimpleQueue()
         self.session.get(key, zenoh.handlers.Callback(replies.put, lambda: replies.put(_NO_MORE_REPLIES)),
                          payload=payload, encoding=MSGPACK if payload is not None else None, timeout=timeout,
-                         congestion_control=zenoh.CongestionControl.BLOCK, **options)
+                         congestion_control=zenoh.CongestionControl.BLOCK, **{"consolidation": UNCONSOLIDATED,
+                                                                              **options})
         while True:
             try:
                 reply = take(replies, STOP_POLL_S)
@@ -448,16 +458,17 @@ class Bus:
         """Send one query without waiting: one `Answer(tag, ...)` goes into `inbox`, with
         the first reply, or the error (an error reply, no reply within `timeout`)."""
         answered = threading.Event()
+        errors: list[str] = []  # the first error reply, told only if no answer comes (see `request`)
 
         def on_reply(reply: zenoh.Reply) -> None:
             if answered.is_set():
                 return
-            answered.set()
             if reply.ok is None:
-                late = _is_late(reply.err)
-                inbox.put(Answer(tag, error=_late_text(key, timeout) if late else
-                                 f"{key}: {_error_text(reply.err.payload.to_bytes())}"))
+                if not errors:
+                    errors.append(_late_text(key, timeout) if _is_late(reply.err) else
+                                  f"{key}: {_error_text(reply.err.payload.to_bytes())}")
                 return
+            answered.set()
             try:
                 inbox.put(Answer(tag, message=msgspec.msgpack.decode(reply.ok.payload.to_bytes(), type=reply_type)))
             except (msgspec.DecodeError, msgspec.ValidationError) as exc:
@@ -465,12 +476,12 @@ class Bus:
 
         def on_done() -> None:
             if not answered.is_set():
-                inbox.put(Answer(tag, error=_no_reply_text(key, timeout)))
+                inbox.put(Answer(tag, error=errors[0] if errors else _no_reply_text(key, timeout)))
 
         payload = encode(request) if request is not None else None
         self.session.get(key, zenoh.handlers.Callback(on_reply, on_done), payload=payload,
                          encoding=MSGPACK if payload is not None else None, timeout=timeout,
-                         congestion_control=zenoh.CongestionControl.BLOCK)
+                         congestion_control=zenoh.CongestionControl.BLOCK, consolidation=UNCONSOLIDATED)
 
     def request_when_answering(
         self, key: str, request: Message | None, reply_type: type[M], *, timeout: float,

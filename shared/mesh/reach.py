@@ -175,7 +175,9 @@ class ReachWatch:
     def _hub_peers(self) -> dict[str, str]:
         peers: dict[str, str] = {}
         for router in self.session.info.routers_zid():
-            for reply in self.session.get(f"@/{router}/router", timeout=QUERY_TIMEOUT_S):
+            # Unconsolidated, as every query of the mesh's (bus.UNCONSOLIDATED says why).
+            for reply in self.session.get(f"@/{router}/router", timeout=QUERY_TIMEOUT_S,
+                                          consolidation=zenoh.ConsolidationMode.NONE):
                 if reply.ok is None:
                     continue
                 try:
