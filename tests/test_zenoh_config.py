@@ -20,6 +20,8 @@ def test_by_hand_the_sim_listens_on_7447_and_the_others_connect_there(monkeypatc
     assert setting(service, "listen/endpoints") == ["tcp/127.0.0.1:0"]  # loopback only
     for config in (hub, service):
         assert setting(config, "scouting/multicast/enabled") is False
+        # One dialer per pair of peers (session.py says why; tests/test_hosts.py's cut laps)
+        assert setting(config, "scouting/gossip/autoconnect_strategy")["peer"]["to_peer"] == "greater-zid"
 
 
 def test_flags_and_files_override_the_defaults(tmp_path, monkeypatch):

@@ -84,6 +84,7 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, *, mode_flag: bool = Tr
 
 
 LINK_LEASE_MS = 3000
+AUTOCONNECT_STRATEGY = {"peer": {"to_router": "always", "to_peer": "greater-zid"}}
 
 
 def build_config(
@@ -133,6 +134,16 @@ def build_config(
         # after this, well inside the sim's lockstep timeout: a vanished participant's
         # token goes and the barrier drops it instead of failing (Zenoh's default: 10 s).
         _insert(config, "transport/link/tx/lease", LINK_LEASE_MS)
+        # Of two peers, only the one with the greater id dials the other. When both may dial,
+        # a silent cut can leave one side holding the transport it dialed (an outbound link)
+        # while the other, whose lease ran out, dials back with a new session: Zenoh adds that
+        # inbound link to the old transport (it counts inbound links only), and the two sides'
+        # declarations no longer agree: the mission's marks were answered by the markers'
+        # odom/resume queryable, and dropped, for 60 s (docs/deploy.md). With one dialer per
+        # pair, a side that still holds the old transport refuses the new link instead, and
+        # both start afresh once its lease runs out.
+        for scouting in ("gossip", "multicast"):
+            _insert(config, f"scouting/{scouting}/autoconnect_strategy", AUTOCONNECT_STRATEGY)
     _insert(config, "connect/endpoints", connect)
     _insert(config, "listen/endpoints", listen)
     if not config_file or multicast_scouting:
