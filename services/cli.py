@@ -7,18 +7,26 @@ Each command lives in its own module exposing `add_arguments(parser)` and
 
 from __future__ import annotations
 
-import argparse
-import errno
-import importlib
-import logging
+import os
 import signal
 import sys
 
-import zenoh
+if __name__ == "__main__" or os.path.basename(sys.argv[0]) == "wheelmesh":
+    # Held from the first line: a SIGINT or SIGTERM while the modules below load (zenoh,
+    # cryptography: a service started by `up` and stopped at once) raised a KeyboardInterrupt
+    # traceback from inside an import; held, it arrives once `_main` is ready for it.
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
 
-from shared.contract.params import ParamsError
-from shared.mesh.node import ConfigError, ServiceFailed, setup_logging
-from shared.mesh.session import Interrupted, ZenohConfigError
+import argparse  # noqa: E402
+import errno  # noqa: E402
+import importlib  # noqa: E402
+import logging  # noqa: E402
+
+import zenoh  # noqa: E402
+
+from shared.contract.params import ParamsError  # noqa: E402
+from shared.mesh.node import ConfigError, ServiceFailed, setup_logging  # noqa: E402
+from shared.mesh.session import Interrupted, ZenohConfigError  # noqa: E402
 
 COMMANDS: dict[str, tuple[str, str]] = {
     # mesh nodes
@@ -82,7 +90,9 @@ def _main(argv: list[str]) -> int:
     try:
         parser = build_parser(command if command in COMMANDS else None)
     finally:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, held)
+        stopped = _release(held)
+    if stopped:  # a stop that came while the modules loaded: nothing was started, a clean exit
+        return 0
     args = parser.parse_args(argv)
     setup_logging(getattr(args, "log_level", None))
     # Zenoh's own log (Rust side): errors only unless RUST_LOG asks for more.
@@ -97,6 +107,14 @@ def _main(argv: list[str]) -> int:
         return 1
     except Interrupted as exc:  # asked to stop before it was up: a clean stop
         logging.getLogger(f"wheelmesh.{args.command}").info("%s", exc)
+        if exc.thread_in_zenoh:
+            # A thread still inside zenoh.open (a client waiting for its router) would be
+            # torn down as the interpreter ends, and abort the process (SIGABRT, "FATAL:
+            # exception not rethrown"). Nothing is started yet: end here, output flushed.
+            logging.shutdown()
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(0)
         return 0
     except OSError as exc:
         if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
@@ -105,6 +123,15 @@ def _main(argv: list[str]) -> int:
         print(f"wheelmesh {args.command}: error: disk full: cannot write {exc.filename or 'a file'} "
               f"({exc.strerror})", file=sys.stderr)
         return 1
+
+
+def _release(held: set[signal.Signals]) -> bool:
+    """Unblock `held`; True if one of them was waiting (and so raised KeyboardInterrupt)."""
+    try:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, held)
+    except KeyboardInterrupt:
+        return True
+    return False
 
 
 def _raise_keyboard_interrupt(_signum: int, _frame: object) -> None:

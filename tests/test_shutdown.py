@@ -58,6 +58,25 @@ def test_a_client_waiting_for_its_router_stops_at_once(mesh: LocalMesh):
     assert status == 0 and elapsed < PROMPT_S
 
 
+@pytest.mark.parametrize("delay_s", [0.0, 0.05, 0.15, 0.3, 0.6, 1.0, 1.5])
+def test_a_stop_at_any_moment_of_start_up_is_a_clean_exit(tmp_path, delay_s: float):
+    """As a supervisor stops what it started a moment ago: while the interpreter starts,
+    while the modules load, inside zenoh.open (a client waiting for its router), each gives
+    exit 0 without a traceback (before: KeyboardInterrupt tracebacks from inside imports,
+    exit -2 or 130, and a SIGABRT from a thread torn down inside Zenoh)."""
+    nowhere = f"tcp/127.0.0.1:{free_port()}"
+    service = ServiceProcess("controller", ["controller", "--zenoh-mode", "client", "--connect", nowhere],
+                             tmp_path / "controller.log")
+    try:
+        time.sleep(delay_s)
+        elapsed, status = stop_time(service, signal.SIGTERM if int(delay_s * 100) % 2 else signal.SIGINT)
+    finally:
+        service.stop(signal.SIGKILL, timeout=5)
+    assert status == 0, service.output[-2000:]
+    assert "Traceback" not in service.output and "FATAL" not in service.output, service.output[-2000:]
+    assert elapsed < PROMPT_S + 0.5  # the interpreter may still be loading its modules
+
+
 def test_links_that_keep_changing_do_not_hold_a_stop_back():
     class Churning:  # a session whose set of peers changes every time it is asked
         count = 0

@@ -91,12 +91,21 @@ class ServiceProcess:
         log_path.parent.mkdir(parents=True, exist_ok=True)
         self._log = log_path.open("ab")
         command = [*WHEELMESH, *argv] if replacement is None else [*replacement.program, *argv[1:]]
-        # A new session: terminal signals reach only the supervisor, which forwards them.
-        self.proc = subprocess.Popen(
-            command, stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-            start_new_session=True, cwd=REPO if replacement is None else replacement.cwd,
-            env={**os.environ, SUPERVISOR_PID_ENV: str(os.getpid())},  # it stops if we are killed
-        )
+        # A wheelmesh service starts with SIGINT and SIGTERM held (a child inherits the mask):
+        # a stop while its interpreter starts waits for services/cli.py to take it, not
+        # Python's default (killed by the signal, or a traceback from inside an import). A
+        # replacement's program starts as a user would start it.
+        held = {signal.SIGINT, signal.SIGTERM} if replacement is None else set()
+        previous = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+        try:
+            # A new session: terminal signals reach only the supervisor, which forwards them.
+            self.proc = subprocess.Popen(
+                command, stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                start_new_session=True, cwd=REPO if replacement is None else replacement.cwd,
+                env={**os.environ, SUPERVISOR_PID_ENV: str(os.getpid())},  # it stops if we are killed
+            )
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
     @property
     def output(self) -> str:

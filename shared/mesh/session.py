@@ -42,6 +42,7 @@ CA_CERTIFICATE = "ca.pem"
 EPHEMERAL_LOOPBACK = "tcp/127.0.0.1:0"
 MODES = ("peer", "client", "router")
 CLIENT_CONNECT_TIMEOUT_MS = 30_000
+OPEN_WAIT_ON_STOP_S = 0.5  # a stop while zenoh.open runs waits this long for it to end (a peer's: ms)
 log = logging.getLogger("wheelmesh.session")
 
 
@@ -50,7 +51,13 @@ class ZenohConfigError(ValueError):
 
 
 class Interrupted(Exception):
-    """The process was asked to stop (SIGINT/SIGTERM) while it waited: not a failure."""
+    """The process was asked to stop (SIGINT/SIGTERM) while it waited: not a failure.
+    `thread_in_zenoh`: a thread is still inside a Zenoh call that cannot be interrupted
+    (the process must end without tearing it down: services/cli.py)."""
+
+    def __init__(self, message: str, *, thread_in_zenoh: bool = False):
+        super().__init__(message)
+        self.thread_in_zenoh = thread_in_zenoh
 
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser, *, mode_flag: bool = True) -> None:
@@ -329,7 +336,10 @@ def open_session(config: zenoh.Config, *, stop: threading.Event | None = None) -
     while opener.is_alive():
         opener.join(0.05)
         if stop is not None and stop.is_set() and opener.is_alive():
-            raise Interrupted("stopped while opening the Zenoh session")
+            opener.join(OPEN_WAIT_ON_STOP_S)  # a peer's open ends within it: closed cleanly below
+            if "session" in outcome:
+                outcome["session"].close()
+            raise Interrupted("stopped while opening the Zenoh session", thread_in_zenoh=opener.is_alive())
     if "error" in outcome:
         raise ZenohConfigError(f"cannot open Zenoh session: {outcome['error']}") from outcome["error"]
     session = outcome["session"]
