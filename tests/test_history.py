@@ -1,14 +1,17 @@
 """The batches a publisher keeps (shared/mesh/batch_history.py): small batches merged into
 chunks as they are answered, with the same answers as before, whatever the request."""
 
+import itertools
 import queue
 import random
 import threading
 
-from shared.contract.messages import HistoryRequest, StateBatch, rows_after
+from shared.contract.messages import Clock, HistoryRequest, StateBatch, rows_after
 from shared.mesh import batch_history, read_queries
 from shared.mesh.batch_history import BatchHistory
 from shared.mesh.bus import encode
+
+from fakes import FakeBus
 
 FLOAT_COLUMNS = ("left_position", "right_position", "left_velocity", "right_velocity", "x", "y", "theta", "v",
                  "omega", "command_left", "command_right")
@@ -99,10 +102,22 @@ class _Query:
 
 def test_read_queries_answer_the_smallest_first_whatever_came_before():
     pending = queue.PriorityQueue()
-    admission = read_queries._Admission(pending, lambda request: request.max_rows)
+    admission = read_queries._Admission(pending, lambda request: request.max_rows, itertools.count())
     for rows in (6000, 6000, 5, 6000, 1):
         admission.put(_Query(rows))
     assert [pending.get_nowait()[2].rows for _ in range(5)] == [1, 5, 6000, 6000, 6000]
+
+
+def test_queries_of_several_keys_with_equal_estimates_all_wait_their_turn():
+    """The keys a node serves share one queue: equal estimates are told apart by arrival,
+    counted across keys (each key counting its own made two entries equal up to their
+    events, and the query was lost in a TypeError; 16 robots' sim/info timed out)."""
+    reads = read_queries.ReadQueries("sim", FakeBus(), threading.Event())
+    for key in ("a/info", "b/info", "c/stats"):
+        reads.serve(key, None, lambda _request: Clock(stamp_ns=1))
+    for key in ("a/info", "b/info", "c/stats", "a/info"):
+        reads.bus.query(key)
+    assert reads._queue.qsize() == 4
 
 
 def test_the_history_tells_the_rows_of_an_answer_before_answering():

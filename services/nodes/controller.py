@@ -175,7 +175,11 @@ class ControllerService(Node):
             self.bus.count_malformed("state (tick jump)", f"tick {batch.tick[0]} after {self.sim_tick}: skipped")
             return
         if self.timebase is None:
-            info = self.bus.request(self.keys.sim_info, None, SimInfo, timeout=5.0)
+            try:
+                info = self.bus.request(self.keys.sim_info, None, SimInfo, timeout=5.0)
+            except RequestError as exc:  # a loaded sim answers late: asked again at the next batch
+                self.log.warning("%s; asking again at the next state batch", exc)
+                return
             self.timebase = Timebase(info.physics_hz, info.control_hz)
         if batch.tick[-1] <= self.sim_tick:
             if repeated:

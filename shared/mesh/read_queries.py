@@ -55,6 +55,10 @@ class ReadQueries:
         # (estimated rows, arrival, query): the small first, so that a catch-up of a few
         # rows or a stats query never waits behind a flood of whole-history reads
         self._queue: queue.PriorityQueue[tuple[int, int, QueryEvent]] = queue.PriorityQueue()
+        # One count of arrivals for every key served here: the tie-break of equal estimates
+        # must be unique across keys, or two entries compare their events (a TypeError in
+        # Zenoh's callback, the query never answered: a fleet's sim/info timed out).
+        self._arrivals = itertools.count()
         self._rows = TokenBucket(ROWS_PER_S, BURST_ROWS)
         self._cpu = TokenBucket(CPU_SHARE, CPU_BURST_S)
         self._thread: threading.Thread | None = None
@@ -70,7 +74,7 @@ class ReadQueries:
                 self._spend(rows(reply))
             return reply
 
-        self.bus.serve(key, request_type, costed, _Admission(self._queue, estimate))
+        self.bus.serve(key, request_type, costed, _Admission(self._queue, estimate, self._arrivals))
 
     def start(self) -> None:
         if self._thread is None:
@@ -152,10 +156,11 @@ class _Admission:
     """The inbox `Bus.serve` puts queries into: a query beyond MAX_PENDING is answered
     "busy" at once on Zenoh's thread (cheap), so a flood queues nothing."""
 
-    def __init__(self, pending: queue.PriorityQueue, estimate: Callable[[Any], int] | None):
+    def __init__(self, pending: queue.PriorityQueue, estimate: Callable[[Any], int] | None,
+                 arrivals: itertools.count):
         self._pending = pending
         self._estimate = estimate
-        self._arrivals = itertools.count()
+        self._arrivals = arrivals
 
     def put(self, event: QueryEvent) -> None:
         if self._pending.qsize() >= MAX_PENDING:
