@@ -21,7 +21,15 @@ from services.tools.fleet_mission import FleetMission
 from services.tools.supervision import MeshOptions, ServiceMesh
 from shared.contract.course import LAP_LENGTH, MAX_ROBOTS, lap_goals, start_poses
 from shared.contract.keys import Keys, robot_names
-from shared.contract.messages import ControllerStatus, GroundTruth, Horizon, ServiceStats, SimInfo, WheelCommand
+from shared.contract.messages import (
+    WORLD_LIMIT_M,
+    ControllerStatus,
+    GroundTruth,
+    Horizon,
+    ServiceStats,
+    SimInfo,
+    WheelCommand,
+)
 from shared.core.inverse_kinematics import compose
 from shared.mesh.node import ConfigError
 from shared.mesh.session import free_port
@@ -35,20 +43,31 @@ A, B = Keys("a"), Keys("b")
 # -- where a fleet starts ---------------------------------------------------------------
 
 
-@pytest.mark.parametrize("world, count", [("boxes", 1), ("boxes", 2), ("boxes", 3), ("boxes", 4), ("open", 8)])
+@pytest.mark.parametrize("world, count", [("boxes", 1), ("boxes", 2), ("boxes", 3), ("boxes", 4), ("open", 8),
+                                          ("open", MAX_ROBOTS["open"])])
 def test_each_robot_starts_apart_and_its_laps_close_where_it_started(world, count):
     starts = start_poses(world, count)
     assert starts[0][:3] == (0.0, 0.0, 0.0)  # the first where the seed's robot starts
+    lanes = []  # on the open floor: each robot's lap, as the box its corners span
     for i, first in enumerate(starts):
         for second in starts[i + 1:]:
             assert math.dist(first[:2], second[:2]) >= 2.9  # at least the course's shorter side apart
         pose = first[:3]
         goals = lap_goals(1, first.first_leg)
+        corners = []
         for goal in goals:
             pose = compose(pose, goal)
+            corners.append(pose[:2])
+        assert all(abs(x) <= WORLD_LIMIT_M and abs(y) <= WORLD_LIMIT_M for x, y in corners)  # on the floor
+        lanes.append((min(x for x, _ in corners), max(x for x, _ in corners),
+                      min(y for _, y in corners), max(y for _, y in corners)))
         assert pose[:2] == pytest.approx(first[:2], abs=1e-9)
         assert math.remainder(pose[2] - first.theta, 2 * math.pi) == pytest.approx(0.0, abs=1e-9)
         assert sum(goal.y for goal in goals) == pytest.approx(LAP_LENGTH)
+    if world == "open":  # no two laps within a metre of each other
+        for i, (x0, x1, y0, y1) in enumerate(lanes):
+            for u0, u1, v0, v1 in lanes[i + 1:]:
+                assert x1 + 1.0 <= u0 or u1 + 1.0 <= x0 or y1 + 1.0 <= v0 or v1 + 1.0 <= y0
 
 
 def test_the_boxes_course_has_room_for_four_robots():

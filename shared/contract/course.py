@@ -80,6 +80,8 @@ DEFAULT_WORLD = "boxes"
 
 MAX_ROBOTS = {"boxes": len(LAP_LEGS), "open": 16}
 LANE_SPACING = 4.4  # m between the rectangles of robots on the open floor (the course is 2.9 m wide)
+LANES_PER_ROW = 8  # then a row further on: 16 lanes in one row would reach x = 66 m, off the 50 m floor
+ROW_SPACING = 5.25  # m between rows of lanes (the course is 3.75 m long)
 _CORNER_HEADINGS = (0.0, math.pi / 2, math.pi, -math.pi / 2)  # arriving at corner k, wrapped
 
 
@@ -94,12 +96,13 @@ class StartPose(NamedTuple):
 
 def start_poses(world: str, robots: int) -> list[StartPose]:
     """The start of each of `robots` robots on `world` (the first at the origin): on the
-    course the corners spread round it, on the open floor one lane each."""
+    course the corners spread round it, on the open floor one lane each, LANES_PER_ROW to a row."""
     if not 1 <= robots <= MAX_ROBOTS[world]:
         raise ValueError(f"the {world} world has room for 1 to {MAX_ROBOTS[world]} robots, not {robots}"
                          + (" (one per corner; --world open has lanes for more)" if world == "boxes" else ""))
     if world == "open":
-        return [StartPose(index * LANE_SPACING, 0.0, 0.0, 0) for index in range(robots)]
+        return [StartPose((index % LANES_PER_ROW) * LANE_SPACING, (index // LANES_PER_ROW) * ROW_SPACING, 0.0, 0)
+                for index in range(robots)]
     corners = [round(index * len(LAP_LEGS) / robots) for index in range(robots)]
     return [StartPose(*COURSE_CORNERS[k], _CORNER_HEADINGS[k], k) for k in corners]
 
