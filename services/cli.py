@@ -16,9 +16,14 @@ if __name__ == "__main__" or os.path.basename(sys.argv[0]) == "wheelmesh":
     # cryptography: a service started by `up` and stopped at once) raised a KeyboardInterrupt
     # traceback from inside an import; held, it arrives once `_main` is ready for it.
     signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    # A process started in the background by a shell inherits SIGINT ignored, and Python
+    # then leaves it so: an early SIGINT (the supervisor's way to stop a service) was lost
+    # and the service ran on. It always means stop here.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 import argparse  # noqa: E402
 import errno  # noqa: E402
+import faulthandler  # noqa: E402
 import importlib  # noqa: E402
 import logging  # noqa: E402
 
@@ -74,6 +79,8 @@ def main(argv: list[str] | None = None) -> int:
     # while the command's modules load (a service restarted and stopped at once) is a
     # quiet exit too, not a traceback.
     signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
+    # `kill -USR1 <pid>`: every thread's Python stack into the log, for a process that hangs.
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     try:
         return _main(sys.argv[1:] if argv is None else argv)
     except KeyboardInterrupt:
@@ -126,10 +133,13 @@ def _main(argv: list[str]) -> int:
 
 
 def _release(held: set[signal.Signals]) -> bool:
-    """Unblock `held`; True if one of them was waiting (and so raised KeyboardInterrupt)."""
+    """Unblock `held`; True if one of them was waiting. Asked of the kernel before the
+    unblock, whatever the signal's disposition (an ignored one is dropped at the unblock)."""
+    if held & signal.sigpending():
+        return True
     try:
         signal.pthread_sigmask(signal.SIG_UNBLOCK, held)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # one came between the two calls
         return True
     return False
 

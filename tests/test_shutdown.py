@@ -70,9 +70,12 @@ def test_a_stop_at_any_moment_of_start_up_is_a_clean_exit(tmp_path, delay_s: flo
     try:
         time.sleep(delay_s)
         elapsed, status = stop_time(service, signal.SIGTERM if int(delay_s * 100) % 2 else signal.SIGINT)
+        if status is None:  # where it hangs, into its log (services/cli.py registers SIGUSR1)
+            service.send_signal(signal.SIGUSR1)
+            time.sleep(1.0)
     finally:
         service.stop(signal.SIGKILL, timeout=5)
-    assert status == 0, service.output[-2000:]
+    assert status == 0, service.output[-6000:]
     assert "Traceback" not in service.output and "FATAL" not in service.output, service.output[-2000:]
     assert elapsed < PROMPT_S + 0.5  # the interpreter may still be loading its modules
 
