@@ -46,11 +46,13 @@ from shared.contract.messages import (
 )
 from shared.core.kinematics import WheelGeometry, limited_wheel_rates
 from shared.core.limits import WheelLimits
-from shared.mesh.bus import Bus, RequestError
+from shared.mesh.bus import Answer, Bus, RequestError
 from shared.mesh.node import ConfigError, Node, ServiceContext, add_service_arguments
 
 MARK_TIMEOUT_S = 15.0  # wall s: the marker recorder waits up to 10 s for the poses of a stamp
 DESCRIBE_RETRY_S = 1.0
+DESCRIBE_TIMEOUT_S = 2.0
+DESCRIBE_TAG = "describe"
 INSTALL_HINT = "the ROS 2 bridge needs the ros2 extra: uv sync --extra ros2"
 
 
@@ -119,6 +121,7 @@ class Ros2Bridge(Node):
         self.newest_odom_ns = -1
         self.described: int | None = None  # the sim run whose robot /robot_description and /tf_static show
         self.describe_after = 0.0  # monotonic s: sim/info is asked again after this, not at every batch
+        self.describing = False  # a sim/info for the description is under way
         self.held = [0.0, 0.0]  # the wheel rates ROS asked for last
         self.driving = False  # a rate is held (sent again each batch)
         self.twist_until_ns: int | None = None  # /cmd_vel: the rates stop at this sim time
@@ -126,6 +129,7 @@ class Ros2Bridge(Node):
         self.command_pub = bus.publisher(keys.cmd_wheels)
         self.on(WheelRate, self._on_wheel_rate)
         self.on(BodyTwist, self._on_twist)
+        self.on(Answer, self._on_description)
         self.subscribe(keys.state, StateBatch, self._on_state)
         self.subscribe(keys.odom_batch, OdometryBatch, self._on_odometry)
         self.subscribe(keys.marker_added, Marker, self._on_marker)
@@ -184,7 +188,7 @@ class Ros2Bridge(Node):
             self.epoch, self.newest_ns, self.geometry = batch.epoch, -1, None
         side = self.side
         if side is not None and self.described != batch.epoch:
-            self._describe(side, batch)
+            self._describe()
         for i, stamp in enumerate(batch.stamp_ns):
             if stamp <= self.newest_ns:
                 continue  # published again by a waiting sim
@@ -201,19 +205,26 @@ class Ros2Bridge(Node):
         elif self.driving:
             self._send()  # held: the sim's command timeout must not stop it
 
-    def _describe(self, side, batch: StateBatch) -> None:
-        """The robot of this sim run on the latched topics, once the sim tells its geometry
-        (asked at most once a second while it does not answer)."""
-        if time.monotonic() < self.describe_after:
+    def _describe(self) -> None:
+        """Ask the sim for its geometry, without waiting (the node thread streams on): the
+        answer puts the robot of this run on the latched topics (`_on_description`)."""
+        if self.describing or time.monotonic() < self.describe_after:
             return
-        info = self._nominal()
-        if info is None or info.epoch != batch.epoch:
-            self.geometry = None
+        self.describing = True
+        self.bus.request_async(self.keys.sim_info, None, SimInfo, self.inbox, DESCRIBE_TAG, timeout=DESCRIBE_TIMEOUT_S)
+
+    def _on_description(self, answer: Answer) -> None:
+        if answer.tag != DESCRIBE_TAG:
+            return
+        self.describing = False
+        info = answer.message
+        if info is None or info.epoch != self.epoch or self.side is None:  # asked again, at most once a second
             self.describe_after = time.monotonic() + DESCRIBE_RETRY_S
             return
-        side.publish(ros.ROBOT_DESCRIPTION, ros.robot_description(info))
-        side.publish(ros.TF_STATIC, ros.static_transforms(info, batch.stamp_ns[0]))
-        self.described = batch.epoch
+        self.geometry = info
+        self.side.publish(ros.ROBOT_DESCRIPTION, ros.robot_description(info))
+        self.side.publish(ros.TF_STATIC, ros.static_transforms(info, max(self.newest_ns, 0)))
+        self.described = info.epoch
 
     def _on_odometry(self, batch: OdometryBatch) -> None:
         if self.side is None:
