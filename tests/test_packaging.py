@@ -18,7 +18,7 @@ import pytest
 
 from tests.conftest import REPO
 
-pytestmark = [pytest.mark.integration, pytest.mark.xdist_group("ros2")]
+pytestmark = pytest.mark.integration
 ROS_IMPORTS = "import rclpy, std_msgs.msg, nav_msgs.msg, tf2_msgs.msg, services.nodes.ros2_bridge.ros_side"
 SOURCES = ("pyproject.toml", "uv.lock", "README.md", "services", "shared")
 
@@ -67,18 +67,14 @@ def test_the_readme_set_up_then_an_exact_sync_of_the_ros2_extra_keeps_rclpy_and_
     assert removed.returncode != 0
 
 
-def test_the_same_exact_sync_twice_and_then_uv_run_keep_rclpy(project):
+def test_the_same_exact_sync_twice_then_uv_run_keep_rclpy_and_a_plain_sync_removes_ros_whole(project):
     uv(project, "sync", "--extra", "ros2")
     uv(project, "sync", "--extra", "ros2")
     uv(project, "run", "python", "-c", "pass")  # an inexact sync of the project alone
     found = imports(project, "import rclpy, std_msgs.msg, geometry_msgs.msg, services.nodes.ros2_bridge.service")
     assert found.returncode == 0, found.stderr[-2000:]
-
-
-def test_a_plain_sync_after_the_ros2_extra_removes_it_whole(project):
-    """Back to the project without ROS: nothing of it stays importable half-removed, and
-    the bridge says how to install it."""
-    uv(project, "sync", "--extra", "ros2")
+    # Back to the project without ROS: nothing of it stays importable half-removed, and the
+    # bridge says how to install it.
     uv(project, "sync")
     gone = imports(project, "import rclpy")
     assert "No module named 'rclpy'" in gone.stderr, gone.stderr[-2000:]
