@@ -1,5 +1,6 @@
 """The Rerun recorder's stream follower (services/nodes/recorder/follow.py) on a fake bus:
-rows that wait behind a gap still being fetched are not lost when the recorder stops."""
+rows that wait behind a gap still being fetched are not lost when the recorder stops; and the
+path it keeps for the picture, in bounded memory."""
 
 from __future__ import annotations
 
@@ -42,3 +43,18 @@ def test_finish_without_a_gap_changes_nothing():
     follow, states, _odometries = follower(FakeBus())
     follow.finish()
     assert states == [] and follow.gap is None
+
+
+def test_a_path_for_the_picture_keeps_bounded_memory_evenly_spread_whatever_the_run():
+    """A day at 60 Hz (5 million poses) keeps at most the limit, spread evenly in time,
+    from the first pose to the newest."""
+    from services.nodes.recorder.track import DecimatedPath
+
+    path = DecimatedPath(limit=1000)
+    for start in range(0, 5_184_000, 6_000):  # batches, as the odometry's
+        path.extend((float(i), 0.0) for i in range(start, start + 6_000))
+        assert len(path.points) <= 1001
+    kept = [x for x, _ in path.points]
+    assert 500 <= len(kept) <= 1001 and kept[0] == 0.0 and kept[-1] == 5_183_999.0
+    steps = {b - a for a, b in zip(kept[:-2], kept[1:-1], strict=True)}
+    assert steps == {float(path.stride)}  # evenly spread, the newest point apart

@@ -369,7 +369,8 @@ class Recorder(Node):
 
     def write_png(self, path: Path) -> None:
         try:
-            draw_trajectories(path, [RobotPaths(track.keys.robot, track.paths["true"], track.paths["estimated"],
+            draw_trajectories(path, [RobotPaths(track.keys.robot, track.paths["true"].points,
+                                                track.paths["estimated"].points,
                                                 track.markers, track.scene.true_color, track.scene.estimated_color,
                                                 track.estimates())
                                      for track in self.tracks],

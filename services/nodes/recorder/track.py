@@ -51,6 +51,37 @@ STRIP_EVERY = 6  # of every 6th pose (10 Hz, 15 mm apart at full speed: a line; 
 CHI2_2DOF_95 = 5.991  # the 95 % quantile of chi-square with 2 degrees of freedom: the ellipse's scale
 ELLIPSE_POINTS = 48
 WHEEL_EVERY_TICKS = 6  # the wheels' drawn rotation at 10 Hz: a picture, not a measurement
+PATH_POINTS = 10_000  # at most, per trajectory, kept for the picture (about 1 MB)
+
+
+class DecimatedPath:
+    """A trajectory's points for the picture, in memory that does not grow with the run:
+    every `stride`-th point is kept; past `limit` kept, every other one goes and the
+    stride doubles, so a run of any length keeps between half the limit and all of it,
+    evenly spread in time; the newest point is always in `points` (the picture's end).
+    (A list of every pose grew by about 18 KB per second of sim time: 65 MB an hour.)"""
+
+    def __init__(self, limit: int = PATH_POINTS):
+        self.limit = limit
+        self.stride = 1
+        self._seen = 0
+        self._kept: list[tuple[float, float]] = []
+        self._newest: tuple[float, float] | None = None
+
+    def extend(self, points) -> None:
+        for point in points:
+            if self._seen % self.stride == 0:
+                self._kept.append(point)
+            self._seen += 1
+            self._newest = point
+        while len(self._kept) > self.limit:
+            self._kept = self._kept[::2]
+            self.stride *= 2
+
+    @property
+    def points(self) -> list[tuple[float, float]]:
+        ends = (self._seen - 1) % self.stride == 0  # the newest is a kept one
+        return self._kept if ends or self._newest is None else [*self._kept, self._newest]
 
 
 @dataclass
@@ -124,7 +155,7 @@ class RobotTrack:
         self.strip_ends: dict[str, tuple[float, float]] = {}  # the last point sent per trajectory
         self.truth: StampedHistory[tuple[float, float, float]] = StampedHistory(ERROR_HISTORY)
         self.odom: StampedHistory[tuple[float, float, float]] = StampedHistory(ERROR_HISTORY)
-        self.paths: dict[str, list[tuple[float, float]]] = {"true": [], "estimated": []}
+        self.paths: dict[str, DecimatedPath] = {"true": DecimatedPath(), "estimated": DecimatedPath()}
         self.estimate_ends: dict[str, tuple[int, float, float]] = {}  # estimators of your own: newest row
         self.markers: list[Marker] = []
         self.laps_logged = 0  # laps whose figures are series already
@@ -178,7 +209,7 @@ class RobotTrack:
         the odometry's, in the recording and the picture."""
         role = f"estimates/{name}"
         if role not in self.strips:
-            self.strips[role], self.paths[role] = Columns(), []
+            self.strips[role], self.paths[role] = Columns(), DecimatedPath()
             self.rec.log(f"{self.scene.trajectory}/{role}", rr.LineStrips3D.from_fields(
                 colors=[OWN_ESTIMATE_COLORS[len(self.estimate_ends) % len(OWN_ESTIMATE_COLORS)]],
                 radii=[TRAJECTORY_RADIUS["estimated"]]), static=True)
@@ -193,7 +224,7 @@ class RobotTrack:
         found = {}
         for name, (stamp, x, y) in self.estimate_ends.items():
             truth = self.truth.values.get(stamp)
-            found[name] = (self.paths[f"estimates/{name}"], None if truth is None else math.hypot(
+            found[name] = (self.paths[f"estimates/{name}"].points, None if truth is None else math.hypot(
                 x - truth[0], y - truth[1]))
         return found
 

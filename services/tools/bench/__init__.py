@@ -15,7 +15,8 @@ and its printer:
 - `ros2`: the ROS 2 bridge's added latency and losses;
 - `sim_tick`: the sim's own Python per tick beside PyBullet's step, in one process;
 - `hosts`: laps across three emulated hosts against delay and loss (as root);
-- `reads`: a closed-loop lap alone and beside a reader flooding `sim/history`.
+- `reads`: a closed-loop lap alone and beside a reader flooding `sim/history`;
+- `soak`: every service's resident memory over a 40-lap mission.
 
 Every flag is checked before the first run; `--only SECTION` runs some; each section's
 figures are written to bench.json as it finishes, so a late failure loses nothing. Not
@@ -42,6 +43,7 @@ from services.tools.bench import (
     ros2,
     secure,
     sim_tick,
+    soak,
 )
 from services.tools.bench.calibration_noise import CalibrationNoise
 from services.tools.bench.consistency import Consistency
@@ -55,12 +57,13 @@ from services.tools.bench.reads import ReadFlood
 from services.tools.bench.ros2 import Ros2Bridge
 from services.tools.bench.secure import SecureAgainstPlain
 from services.tools.bench.sim_tick import SimTick
+from services.tools.bench.soak import Soak
 from shared.contract.course import MAX_ROBOTS
 from shared.core.goal_executor import CLOSED_LOOP, OPEN_LOOP
 from shared.mesh.node import ConfigError
 
 SECTIONS = ("messaging", "overhead", "placement", "odometry", "secure", "calibration_noise", "consistency", "fleet",
-            "ros2", "sim_tick", "hosts", "reads")
+            "ros2", "sim_tick", "hosts", "reads", "soak")
 
 
 class BenchResults(msgspec.Struct, omit_defaults=True):
@@ -81,6 +84,7 @@ class BenchResults(msgspec.Struct, omit_defaults=True):
     sim_tick: SimTick | None = None
     hosts: Hosts | None = None
     reads: ReadFlood | None = None
+    soak: Soak | None = None
 
 
 class Plan(msgspec.Struct, frozen=True):
@@ -99,6 +103,7 @@ class Plan(msgspec.Struct, frozen=True):
     secure: Path | None
     fleets: tuple[int, ...]
     ros2_laps: int
+    soak_laps: int
     output: Path
 
 
@@ -126,6 +131,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fleets", default="1,2,4,8", help="robot counts of the fleet-cost runs (one lap each)")
     parser.add_argument("--ros2-laps", type=int, default=10,
                         help="laps of the ROS 2 bridge's loss count at real time x5 (needs the ros2 extra)")
+    parser.add_argument("--soak-laps", type=int, default=40, help="laps of the soak's mission (open loop)")
     parser.add_argument("--only", action="append", choices=SECTIONS, default=None, metavar="SECTION",
                         help=f"run only this section, repeatable ({', '.join(SECTIONS)})")
     parser.add_argument("--output", type=Path, default=Path("bench.json"))
@@ -149,14 +155,14 @@ def plan_from(args: argparse.Namespace) -> Plan:
         raise ConfigError("--calibration-seeds must be at least 2 (its figures are a spread)")
     if args.secure is not None and not (args.secure / "ca.pem").is_file():
         raise ConfigError(f"--secure {args.secure}: no secrets there (create them with `wheelmesh secure init`)")
-    if args.ros2_laps < 1:
-        raise ConfigError("--ros2-laps must be positive")
+    if args.ros2_laps < 1 or args.soak_laps < 1:
+        raise ConfigError("--ros2-laps and --soak-laps must be positive")
     wanted = set(args.only or SECTIONS)
     return Plan(sections=tuple(s for s in SECTIONS if s in wanted), laps=laps, closed_loop_laps=closed_laps,
                 placement_laps=args.placement_laps, placed=args.placement == "auto", messages=args.messages,
                 pings=args.pings, calibration_seeds=args.calibration_seeds, consistency_runs=args.consistency_runs,
                 consistency_laps=args.consistency_laps, secure_laps=args.secure_laps, secure=args.secure,
-                fleets=fleets, ros2_laps=args.ros2_laps, output=args.output)
+                fleets=fleets, ros2_laps=args.ros2_laps, soak_laps=args.soak_laps, output=args.output)
 
 
 # -- the sections: each measures, prints, and sets its fields of the results -----------------
@@ -238,6 +244,11 @@ def _reads(plan: Plan, results: BenchResults) -> None:
     reads.print_reads(results.reads)
 
 
+def _soak(plan: Plan, results: BenchResults) -> None:
+    results.soak = soak.measure(plan.soak_laps)
+    soak.print_soak(results.soak)
+
+
 def run(args: argparse.Namespace) -> int:
     plan = plan_from(args)
     results = BenchResults(machine=machine())
@@ -248,7 +259,7 @@ def run(args: argparse.Namespace) -> int:
     sections = {"messaging": _messaging, "overhead": _overhead, "placement": _placement, "odometry": _odometry,
                 "secure": _secure, "calibration_noise": _calibration_noise,
                 "consistency": lambda p, r: _consistency(p, r, keep), "fleet": _fleet, "ros2": _ros2,
-                "sim_tick": _sim_tick, "hosts": _hosts, "reads": _reads}
+                "sim_tick": _sim_tick, "hosts": _hosts, "reads": _reads, "soak": _soak}
     print(f"machine: {results.machine.cpu}, {results.machine.cores} cores", flush=True)
     for name in plan.sections:
         sections[name](plan, results)
