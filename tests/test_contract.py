@@ -10,7 +10,7 @@ import re
 from shared.contract.keys import Keys
 from shared.contract.mcap_format import recorded_streams
 from shared.contract.streams import BATCH, NEWEST_ROW, QUERY, STREAM, STREAMS, TOKEN
-from shared.mesh.access_control import PUBLISH, SERVE, TOKENS
+from shared.mesh.access_control import PUBLISH, SERVE, TOKENS, rules_table
 
 from conftest import REPO, run_cli
 
@@ -72,6 +72,12 @@ def test_the_docs_contract_table_lists_every_key_of_the_registry():
     for row in re.findall(r"(?m)^\| (`[^|]+`) \|", table):
         documented |= set(re.findall(r"`([^`]+)`", row))
     assert documented == set(REGISTRY)
+
+
+def test_the_security_page_shows_the_access_rules_as_they_are():
+    """docs/security.md's table is made from the rules (a copy by hand had lost
+    `@lockstep/state`, `@lockstep/odom` and the ros2 and estimator roles)."""
+    assert rules_table() in (REPO / "docs" / "security.md").read_text()
 
 
 def test_wheelmesh_contract_json_gives_every_key_and_the_schema_of_its_messages():

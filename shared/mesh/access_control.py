@@ -98,3 +98,19 @@ def access_control() -> dict[str, Any]:
         "subjects": [{"id": role, "cert_common_names": [role]} for role in ROLES],
         "policies": policies,
     }
+
+
+def rules_table() -> str:
+    """The rules as docs/security.md's table (markdown), one row per role that may do
+    anything but listen and read; `tests/test_security.py` holds the page to it."""
+    def cell(keys: tuple[str, ...]) -> str:
+        return ", ".join(f"`{key}`" for key in keys) or "-"
+
+    rows = ["| role | may publish | may answer | liveliness tokens | may ask besides the read-only queries |",
+            "|---|---|---|---|---|"]
+    for role in ROLES:
+        if role == "router":
+            continue  # the rules' holder: it listens, and relays what the rules let through
+        rows.append(f"| {role} | {cell(PUBLISH.get(role, ()))} | {cell(SERVE.get(role, ()))} | "
+                    f"{cell(TOKENS.get(role, ()))} | {cell(COMMAND_QUERIES.get(role, ()))} |")
+    return "\n".join(rows)
