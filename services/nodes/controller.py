@@ -27,6 +27,7 @@ from collections import deque
 
 from shared.contract.keys import Keys
 from shared.contract.messages import (
+    MARK_REPLY_TIMEOUT_S,
     CommandSegment,
     ControllerStatus,
     GoalsReply,
@@ -38,7 +39,7 @@ from shared.contract.messages import (
     StateBatch,
 )
 from shared.contract.params import ParamsError, load_params
-from shared.core.goal_executor import CLOSED_LOOP, MODES, OPEN_LOOP, GoalExecutor
+from shared.core.goal_executor import CLOSED_LOOP, DEFAULT_CONTROL_PERIOD_TICKS, MODES, OPEN_LOOP, GoalExecutor
 from shared.core.history import StampedHistory
 from shared.core.inverse_kinematics import DRIVE_WHEEL_SPEED, ROTATE_WHEEL_SPEED, GoalError, validate_goal
 from shared.core.stall import DEFAULT_STALL_TIMEOUT_S, StallWatch
@@ -58,9 +59,7 @@ ODOM_HOLD_EVERY_S = 0.5  # wall s between repeats of the hold (a pause sent as a
 RECENT_ODOM = 600  # odometry rows kept by stamp (10 s at 60 Hz)
 STATUS_PERIOD_NS = 500_000_000  # sim time between status messages when nothing changes
 OPEN_LOOP_LOOKAHEAD_TICKS = 600  # the furthest an open-loop promise reaches (10 s at 60 Hz)
-DEFAULT_CONTROL_PERIOD_TICKS = 6  # closed loop: 10 Hz over 60 Hz state; see the README's Performance section
 MAX_TICK_JUMP = 3600  # ticks (60 s): a state batch further ahead than this is refused
-MARK_TIMEOUT_S = 15.0  # wall s a mark request waits for its reply (the recorder waits for the poses)
 MARK_RETRY_S = 1.0  # wall s before a failed mark request is sent again
 MARK_GIVE_UP_S = 120.0  # wall s after its first attempt a mark is given up (logged)
 
@@ -375,7 +374,7 @@ class ControllerService(Node):
 
     def _send_mark(self, request: MarkRequest, first_attempt: float) -> None:
         self.bus.request_async(self.keys.markers_mark, request, Marker, self.inbox, (request, first_attempt),
-                               timeout=MARK_TIMEOUT_S)
+                               timeout=MARK_REPLY_TIMEOUT_S)
 
     def _on_mark_answer(self, answer: Answer) -> None:
         request, first_attempt = answer.tag

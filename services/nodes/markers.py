@@ -24,6 +24,7 @@ import msgspec
 
 from shared.contract.keys import Keys
 from shared.contract.messages import (
+    MARK_POSES_WAIT_S,
     HistoryRequest,
     Marker,
     MarkerList,
@@ -38,7 +39,6 @@ from shared.mesh.node import ConfigError, Node, ServiceContext, add_service_argu
 from shared.mesh.odometry_resume import OdometryStateKeeper
 
 log = logging.getLogger("wheelmesh.markers")
-WAIT_FOR_POSES_S = 10.0  # wall s a mark waits for the poses of its stamp (e.g. an odometry restarting)
 POSE_DEPTH = 20_000  # poses kept per stream: 333 s of sim time at 60 Hz (a restarted odometry catches up on minutes)
 MAX_LABEL_CHARS = 200
 FETCH_RETRY_S = 0.5  # wall s between looks into the publishers' histories for a missing pose
@@ -136,7 +136,7 @@ class MarkerService(Node):
         if recorded is not None:
             event.reply(recorded)
             return
-        self.pending.append(_PendingMark(event, request.label, stamp, time.monotonic() + WAIT_FOR_POSES_S))
+        self.pending.append(_PendingMark(event, request.label, stamp, time.monotonic() + MARK_POSES_WAIT_S))
 
     def _complete_pending(self) -> None:
         """Record each mark once both poses of its stamp are in, or its wait is over."""

@@ -28,6 +28,7 @@ from services.tools.mission_watch import ControllerLost, MissionWatch
 from shared.contract.course import LAP_LEGS, StartPose, lap_goals
 from shared.contract.keys import Keys
 from shared.contract.messages import (
+    MARK_REPLY_TIMEOUT_S,
     ControllerStatus,
     Goal,
     GoalsReply,
@@ -51,7 +52,6 @@ SETTLE_S = 0.5  # sim s after the last goal before the final pose is taken
 LAP_SIM_S = 140.0  # sim s of one lap, closed loop (the longer mode: 136 s measured)
 SLOWEST_FAST_FACTOR = 5.0  # the slowest real-time factor "as fast as possible" is expected to reach
 START_UP_S = 120.0
-MARK_REPLY_TIMEOUT_S = 15.0  # wall s: the marker recorder waits up to 10 s for the poses of a stamp
 MARKERS_TIMEOUT_S = 30.0  # wall s the mission waits for the marker of every drive
 START_LABEL, END_LABEL = "mission start", "mission end"
 ORIGIN = StartPose(0.0, 0.0, 0.0, 0)  # the seed's start

@@ -337,6 +337,9 @@ class ServiceStats(Message):
 
 # --- markers ---------------------------------------------------------------------------
 
+MARK_POSES_WAIT_S = 10.0  # wall s the markers service waits for the poses of a mark's stamp (an odometry restarting)
+MARK_REPLY_TIMEOUT_S = 15.0  # wall s a mark request waits for its reply: the wait above, and some
+
 
 class MarkRequest(Message):
     stamp_ns: StampNs | None = None  # the sim time to mark; default: the latest known

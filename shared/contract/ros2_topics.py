@@ -52,7 +52,6 @@ TF_STATIC = Topic("/tf_static", "tf2_msgs/msg/TFMessage",
 MARK_POSITION = Topic("/mark_position", "std_srvs/srv/Empty", "a service: a marker at that moment")
 PUBLISHED = (CLOCK, JOINT_STATES, ODOM, TF, GROUND_TRUTH, MARKERS)  # the streams (and a bag's topics)
 DESCRIBED = (ROBOT_DESCRIPTION, TF_STATIC)  # the robot itself, once per sim run: RViz and Foxglove draw it
-SUBSCRIBED = (LEFT_WHEEL, RIGHT_WHEEL, CMD_VEL)
 CMD_VEL_TIMEOUT_NS = 500_000_000  # as diff_drive_controller's cmd_vel_timeout, in sim time
 
 

@@ -35,6 +35,7 @@ from shared.core.kinematics import WheelGeometry, twist_to_wheel_rates, wrap_ang
 
 OPEN_LOOP = "open-loop"
 CLOSED_LOOP = "closed-loop"
+DEFAULT_CONTROL_PERIOD_TICKS = 6  # closed loop: 10 Hz over 60 Hz state (docs/results.md, by control period)
 MODES = (OPEN_LOOP, CLOSED_LOOP)
 
 Pose = tuple[float, float, float]

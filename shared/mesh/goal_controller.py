@@ -30,6 +30,7 @@ from collections import deque
 
 from shared.contract.keys import Keys
 from shared.contract.messages import (
+    MARK_REPLY_TIMEOUT_S,
     CommandSegment,
     ControllerStatus,
     Goal,
@@ -44,7 +45,7 @@ from shared.contract.messages import (
     odometry_rows,
 )
 from shared.contract.params import ParamsError, load_params
-from shared.core.goal_executor import CLOSED_LOOP, MODES
+from shared.core.goal_executor import CLOSED_LOOP, DEFAULT_CONTROL_PERIOD_TICKS, MODES
 from shared.core.kinematics import WheelGeometry, limited_wheel_rates, wrap_angle
 from shared.core.limits import WheelLimits
 from shared.core.timebase import Timebase
@@ -55,7 +56,6 @@ from shared.mesh.node import ConfigError, Node
 Pose = tuple[float, float, float]  # x, y (m), theta (rad) in the odometry's frame
 KEPT_ODOMETRY_ROWS = 600  # rows kept by stamp: a decision's row may arrive before its turn
 STATUS_EVERY_NS = 500_000_000  # sim time between statuses that say nothing new (a mission waits on their stamps)
-MARK_TIMEOUT_S = 15.0  # wall s: the marker recorder waits up to 10 s for the poses of a stamp
 
 
 def add_controller_arguments(parser: argparse.ArgumentParser) -> None:
@@ -93,7 +93,7 @@ class GoalController(Node):
 
     mode = "closed-loop"  # what its status says
 
-    def __init__(self, bus: Bus, keys: Keys, stop: threading.Event, *, period: int = 6,
+    def __init__(self, bus: Bus, keys: Keys, stop: threading.Event, *, period: int = DEFAULT_CONTROL_PERIOD_TICKS,
                  geometry: WheelGeometry | None = None, max_rate: float = WheelLimits.max_rate):
         """`geometry`: the believed one (e.g. a calibration's); default the sim's nominal."""
         super().__init__("controller", bus, keys, stop)
@@ -177,7 +177,7 @@ class GoalController(Node):
                 break
             self.goals_done += 1
             self.bus.request_async(self.keys.markers_mark, MarkRequest(stamp_ns=stamp, label=self.goal.label),
-                                   Marker, self.inbox, self.goal.label, timeout=MARK_TIMEOUT_S)
+                                   Marker, self.inbox, self.goal.label, timeout=MARK_REPLY_TIMEOUT_S)
             self.goal = None
         left, right = limited_wheel_rates(self.geometry, v, omega, self.max_rate)
         ticks = 1 if self.goal is None else self.period

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 from shared.contract import ros2_topics as ros
 from shared.contract.keys import Keys
 from shared.contract.messages import (
+    MARK_REPLY_TIMEOUT_S,
     Marker,
     MarkerList,
     MarkRequest,
@@ -49,7 +50,6 @@ from shared.core.limits import WheelLimits
 from shared.mesh.bus import Answer, Bus, RequestError
 from shared.mesh.node import ConfigError, Node, ServiceContext, add_service_arguments
 
-MARK_TIMEOUT_S = 15.0  # wall s: the marker recorder waits up to 10 s for the poses of a stamp
 DESCRIBE_RETRY_S = 1.0
 DESCRIBE_TIMEOUT_S = 2.0
 DESCRIBE_TAG = "describe"
@@ -179,7 +179,7 @@ class Ros2Bridge(Node):
         if self.newest_ns < 0:
             raise RequestError("no tick from the sim yet")
         self.bus.request(self.keys.markers_mark, MarkRequest(stamp_ns=self.newest_ns, label="ros2 mark_position"),
-                         Marker, timeout=MARK_TIMEOUT_S)
+                         Marker, timeout=MARK_REPLY_TIMEOUT_S)
 
     # -- mesh -> ROS -------------------------------------------------------------------------
 

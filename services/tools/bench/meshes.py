@@ -19,11 +19,11 @@ import msgspec
 from services.tools.boxes_mission import BoxesMission
 from services.tools.supervision import REPO, MeshOptions, ServiceMesh
 from shared.contract.summary import MissionSummary
-from shared.core.goal_executor import CLOSED_LOOP, OPEN_LOOP
+from shared.core.goal_executor import CLOSED_LOOP, DEFAULT_CONTROL_PERIOD_TICKS, OPEN_LOOP
 from shared.mesh.session import free_port
 
 CONTROL_HZ = 60
-CLOSED_LOOP_PERIOD = 6  # the controller's default: 10 Hz over 60 Hz state
+CLOSED_LOOP_PERIOD = DEFAULT_CONTROL_PERIOD_TICKS  # the controller's default
 
 
 class Machine(msgspec.Struct):
