@@ -106,3 +106,12 @@ def test_a_request_gets_the_answer_at_once_while_another_route_never_ends():
             peer.kill()
             peer.wait()
         bus.close()
+
+
+def test_the_bus_counts_what_it_puts_per_key(bus: Bus):
+    """The census's puts (`<service>/stats` `published`), beside what it receives."""
+    first, again, other = bus.publisher("census/a"), bus.publisher("census/a"), bus.publisher("census/b")
+    for publisher, times in ((first, 2), (again, 1), (other, 4)):
+        for stamp in range(times):
+            publisher.put(Clock(stamp_ns=stamp + 1))
+    assert bus.put_counts() == {"census/a": 3, "census/b": 4}

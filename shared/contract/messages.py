@@ -333,6 +333,7 @@ class ServiceStats(Message):
     received: dict[str, int]
     malformed: dict[str, int]
     missed: dict[str, int] = {}  # samples of a recovered stream lost for good (beyond the publisher's cache)
+    published: dict[str, int] = {}  # what it has put, per key
 
 
 # --- markers ---------------------------------------------------------------------------

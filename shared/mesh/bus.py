@@ -213,6 +213,7 @@ class Bus:
         # count: no lock on the path of every sample. `counts()` adds them up.
         self._fixed_key_counts: list[tuple[str, list[int]]] = []
         self._wildcard_counts: list[BoundedCounter] = []
+        self._put_counts: list[tuple[str, list[int]]] = []  # per publisher, counted by its `put`
         self.malformed = BoundedCounter()
         self.missed = BoundedCounter()  # inputs lost for good, per kind
         self._declared: list[Any] = []
@@ -224,7 +225,9 @@ class Bus:
         congestion = zenoh.CongestionControl.BLOCK if must_arrive else zenoh.CongestionControl.DROP
         pub = self.session.declare_publisher(key, encoding=MSGPACK, congestion_control=congestion)
         self._declared.append(pub)
-        return TypedPublisher(pub)
+        count = [0]
+        self._put_counts.append((key, count))
+        return TypedPublisher(pub, count)
 
     # -- subscribing -----------------------------------------------------------------------
 
@@ -287,6 +290,13 @@ class Bus:
                 inbox.put(RawSample(*taken))
 
         self._declared.append(self.session.declare_subscriber(key, on_sample))
+
+    def put_counts(self) -> dict[str, int]:
+        """What this process has published, per key (the delivery census: docs/results.md)."""
+        found: dict[str, int] = {}
+        for key, cell in list(self._put_counts):
+            found[key] = found.get(key, 0) + cell[0]
+        return found
 
     def counts(self) -> tuple[dict[str, int], dict[str, int], dict[str, int]]:
         """Copies of (received, malformed, missed), taken whole (another thread may count meanwhile)."""
@@ -563,14 +573,16 @@ class Bus:
 
 
 class TypedPublisher:
-    def __init__(self, publisher: zenoh.Publisher):
+    def __init__(self, publisher: zenoh.Publisher, count: list[int]):
         self._publisher = publisher
+        self._count = count  # puts so far: written here only (a publisher is used by one thread)
         self.entity = publisher  # what `Bus.undeclare` undeclares
 
     def put(self, message: Message) -> bytes:
         """Publish `message`; the payload as sent (for a publisher that keeps what it sent)."""
         payload = _encoder.encode(message)
         self._publisher.put(payload)
+        self._count[0] += 1
         return payload
 
 

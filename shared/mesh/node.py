@@ -173,7 +173,8 @@ class Node:
 
     def _stats(self, _request: None) -> ServiceStats:
         received, malformed, missed = self.bus.counts()
-        return ServiceStats(service=self.name, received=received, malformed=malformed, missed=missed)
+        return ServiceStats(service=self.name, received=received, malformed=malformed, missed=missed,
+                            published=self.bus.put_counts())
 
     # -- the loop ----------------------------------------------------------------------------
 

@@ -16,7 +16,8 @@ and its printer:
 - `sim_tick`: the sim's own Python per tick beside PyBullet's step, in one process;
 - `hosts`: laps across three emulated hosts against delay and loss (as root);
 - `reads`: a closed-loop lap alone and beside a reader flooding `sim/history`;
-- `soak`: every service's resident memory over a 40-lap mission.
+- `soak`: every service's resident memory over a 40-lap mission;
+- `census`: every key's puts and deliveries per tick over a closed-loop lap.
 
 Every flag is checked before the first run; `--only SECTION` runs some; each section's
 figures are written to bench.json as it finishes, so a late failure loses nothing. Not
@@ -33,6 +34,7 @@ import msgspec
 
 from services.tools.bench import (
     calibration_noise,
+    census,
     consistency,
     fleet,
     hosts,
@@ -46,6 +48,7 @@ from services.tools.bench import (
     soak,
 )
 from services.tools.bench.calibration_noise import CalibrationNoise
+from services.tools.bench.census import Census
 from services.tools.bench.consistency import Consistency
 from services.tools.bench.fleet import FleetRun
 from services.tools.bench.hosts import Hosts
@@ -63,7 +66,7 @@ from shared.core.goal_executor import CLOSED_LOOP, OPEN_LOOP
 from shared.mesh.node import ConfigError
 
 SECTIONS = ("messaging", "overhead", "placement", "odometry", "secure", "calibration_noise", "consistency", "fleet",
-            "ros2", "sim_tick", "hosts", "reads", "soak")
+            "ros2", "sim_tick", "hosts", "reads", "soak", "census")
 
 
 class BenchResults(msgspec.Struct, omit_defaults=True):
@@ -85,6 +88,7 @@ class BenchResults(msgspec.Struct, omit_defaults=True):
     hosts: Hosts | None = None
     reads: ReadFlood | None = None
     soak: Soak | None = None
+    census: Census | None = None
 
 
 class Plan(msgspec.Struct, frozen=True):
@@ -249,6 +253,11 @@ def _soak(plan: Plan, results: BenchResults) -> None:
     soak.print_soak(results.soak)
 
 
+def _census(plan: Plan, results: BenchResults) -> None:
+    results.census = census.measure()
+    census.print_census(results.census)
+
+
 def run(args: argparse.Namespace) -> int:
     plan = plan_from(args)
     results = BenchResults(machine=machine())
@@ -259,7 +268,8 @@ def run(args: argparse.Namespace) -> int:
     sections = {"messaging": _messaging, "overhead": _overhead, "placement": _placement, "odometry": _odometry,
                 "secure": _secure, "calibration_noise": _calibration_noise,
                 "consistency": lambda p, r: _consistency(p, r, keep), "fleet": _fleet, "ros2": _ros2,
-                "sim_tick": _sim_tick, "hosts": _hosts, "reads": _reads, "soak": _soak}
+                "sim_tick": _sim_tick, "hosts": _hosts, "reads": _reads, "soak": _soak,
+                "census": _census}
     print(f"machine: {results.machine.cpu}, {results.machine.cores} cores", flush=True)
     for name in plan.sections:
         sections[name](plan, results)
