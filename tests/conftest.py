@@ -256,3 +256,15 @@ class FaultedRun:
         summary = json.loads(summary_path.read_text()) if summary_path.exists() else None
         markers = [json.loads(line) for line in (self.run_dir / "markers.jsonl").read_text().splitlines()]
         return self.mission.returncode, err, summary, markers
+
+
+# The longest first: the multi-host tests run one after another on one worker (about 7
+# minutes), the compose lap takes 3 and the ROS tests share one worker; handed out first (xdist hands tests out in this
+# order), the rest fills the other worker around them instead of both waiting on them at
+# the end.
+LONGEST_FIRST = ("tests/test_hosts.py", "tests/test_compose.py", "tests/test_ros2.py")
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    items.sort(key=lambda item: next((rank for rank, path in enumerate(LONGEST_FIRST)
+                                      if item.nodeid.startswith(path)), len(LONGEST_FIRST)))
