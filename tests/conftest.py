@@ -259,9 +259,9 @@ class FaultedRun:
 
 
 # The longest first: the multi-host tests run one after another on one worker (about 7
-# minutes), the compose lap takes 3 and the ROS tests share one worker; handed out first (xdist hands tests out in this
-# order), the rest fills the other worker around them instead of both waiting on them at
-# the end.
+# minutes), the compose lap takes 3, and the ROS tests share one worker. Handed out first
+# (xdist hands tests out in this order), they leave the rest to fill the other worker
+# around them, instead of both workers waiting on them at the end.
 LONGEST_FIRST = ("tests/test_hosts.py", "tests/test_compose.py", "tests/test_ros2.py")
 
 
