@@ -3,9 +3,12 @@
 
 import json
 import logging
+import time
 
 from shared.mesh import reach
-from shared.mesh.session import EPHEMERAL_LOOPBACK, build_config, listen_endpoint_toward
+from shared.mesh.session import EPHEMERAL_LOOPBACK, build_config, free_port, listen_endpoint_toward, open_session
+
+from conftest import wait_for
 
 
 def setting(config, key):
@@ -91,3 +94,27 @@ def test_a_gossip_probe_is_no_peer_to_link():
     probe = {"peer": reach.PROBE_ZID_PREFIX + "12", "whatami": "peer", "links": [{"dst": "tcp/10.0.3.2:1"}]}
     report = {"sessions": [probe]}
     assert reach.peers_of_router(report) == {}
+
+
+def test_a_stopped_watch_ends_its_gossip_probe_before_the_session_closes():
+    """A probe still open as a service stops (a cut just mended) used to be torn down inside
+    Zenoh as the interpreter ended: the markers aborted (SIGABRT, "FATAL: exception not
+    rethrown") after their clean stop. `Bus.close` stops the watch first, and the watch
+    ends its probe and waits for its threads."""
+    port = free_port()
+    hub = open_session(build_config(hub=True, listen=[f"tcp/127.0.0.1:{port}"]))
+    config = build_config(connect=[f"tcp/127.0.0.1:{port}"])
+    peer = open_session(config)
+    try:
+        watch = reach.ReachWatch(peer, endpoints=[f"tcp/127.0.0.1:{port}"], probe_config=str(config))
+        watch._probing.set()
+        watch._start_thread(watch._probe, "zenoh-reach-probe", ["aa"])  # a peer that never links: it lingers
+        wait_for(lambda: any(str(z).startswith(reach.PROBE_ZID_PREFIX) for z in hub.info.peers_zid()),
+                 timeout=10, what="the probe linked to the hub")
+        started = time.monotonic()
+        watch.stop()
+        assert time.monotonic() - started < reach.PROBE_LINGER_S - 1.0
+        assert not any(thread.is_alive() for thread in watch._threads)
+    finally:
+        peer.close()
+        hub.close()

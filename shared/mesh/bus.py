@@ -569,6 +569,7 @@ class Bus:
             except Exception:  # already gone with a dead link; nothing left to free
                 log.debug("undeclare failed", exc_info=True)
         self._declared.clear()
+        reach.stop_watching(self.session)
         self.session.close()
 
 

@@ -40,6 +40,7 @@ REPAIR_AFTER_S = 2.0
 REPAIR_BACKOFF_S = (2.0, 4.0, 8.0, 16.0, 30.0)
 PROBE_LINGER_S = 3.0
 PROBE_ZID_PREFIX = "feed"
+STOP_TIMEOUT_S = 5.0  # a probe's open and close, the admin query's timeout, with room
 log = logging.getLogger("wheelmesh.reach")
 _WATCHES: weakref.WeakSet[ReachWatch] = weakref.WeakSet()
 
@@ -78,19 +79,35 @@ class ReachWatch:
         self.next_probe = 0.0
         self._lock = threading.Lock()
         self._probing = threading.Event()  # a probe is open
+        self._stopped = threading.Event()
+        self._threads: list[threading.Thread] = []
         _WATCHES.add(self)
 
     def start(self) -> None:
-        threading.Thread(target=self._run, name="zenoh-reach", daemon=True).start()
+        self._start_thread(self._run, "zenoh-reach")
+
+    def stop(self, timeout: float = STOP_TIMEOUT_S) -> None:
+        """End the checks and any probe, and wait for their threads: one left inside Zenoh
+        (a probe's session, the admin query) as the interpreter ends aborts the process
+        (SIGABRT, "FATAL: exception not rethrown"; seen at a service's stop after a cut)."""
+        self._stopped.set()
+        deadline = time.monotonic() + timeout
+        for thread in list(self._threads):
+            thread.join(max(0.0, deadline - time.monotonic()))
+
+    def _start_thread(self, target, name: str, *args: object) -> None:
+        thread = threading.Thread(target=target, args=args, name=name, daemon=True)
+        self._threads = [t for t in self._threads if t.is_alive()] + [thread]
+        thread.start()
 
     def _run(self) -> None:
-        while not self.session.is_closed():
+        while not self._stopped.is_set() and not self.session.is_closed():
             try:
                 self.check()
             except Exception as exc:  # a session closing under the query: the end
                 if not self.session.is_closed():
                     log.debug("reach check failed: %s", exc)
-            time.sleep(CHECK_PERIOD_S)
+            self._stopped.wait(CHECK_PERIOD_S)
 
     def check(self, now: float | None = None) -> None:
         hub_peers = self._hub_peers()
@@ -102,7 +119,7 @@ class ReachWatch:
             # On a thread of its own: opening it can wait on peers it cannot reach, and the
             # checks (and their warning) go on meanwhile.
             self._probing.set()
-            threading.Thread(target=self._probe, args=(unlinked,), name="zenoh-reach-probe", daemon=True).start()
+            self._start_thread(self._probe, "zenoh-reach-probe", unlinked)
 
     def repair_due(self, now: float) -> list[str]:
         """The peers missed for `REPAIR_AFTER_S` if a probe is due now (backing off while
@@ -135,7 +152,7 @@ class ReachWatch:
         try:
             deadline = time.monotonic() + PROBE_LINGER_S
             wanted = {self.me, *unlinked}
-            while time.monotonic() < deadline and not self.session.is_closed():
+            while time.monotonic() < deadline and not self._stopped.is_set() and not self.session.is_closed():
                 if wanted <= {str(zid) for zid in probe.info.peers_zid()}:
                     time.sleep(0.2)  # its linkstate on those links is sent on linking; let it go out
                     break
@@ -197,6 +214,13 @@ def watch_reach(session: zenoh.Session, config: zenoh.Config) -> None:
         return
     if mode in (None, "peer") and endpoints:
         ReachWatch(session, endpoints=[str(e) for e in endpoints], probe_config=str(config)).start()
+
+
+def stop_watching(session: zenoh.Session) -> None:
+    """Stop the watch of `session` (before it closes), its threads ended."""
+    for watch in list(_WATCHES):
+        if watch.session is session:
+            watch.stop()
 
 
 def hint() -> str:
