@@ -4,15 +4,19 @@ Round numbers again: r = 0.05 m, l = 0.32 m, drive 3 rad/s (v = 0.15 m/s), rotat
 0.5 rad/s (omega = 2 * 0.5 * 0.05 / 0.32 = 0.15625 rad/s).
 """
 
+import dataclasses
 import math
+import re
 
 import pytest
 
 from shared.contract.messages import Goal
 from shared.contract.params import RobotParams
-from shared.core.goal_executor import CLOSED_LOOP, GoalExecutor
+from shared.core.goal_executor import CLOSED_LOOP, CLOSED_LOOP_GAIN_RANGES, ClosedLoopGains, GoalExecutor
 from shared.core.inverse_kinematics import GoalError, goal_steps, plan_goal, validate_goal
 from shared.core.kinematics import ArcOdometry, WheelGeometry, wheel_rates_to_twist
+
+from conftest import run_cli
 
 GEOMETRY = WheelGeometry(0.05, 0.05, 0.32)
 V = 0.15
@@ -115,21 +119,53 @@ def test_open_loop_executor_runs_actions_back_to_back_on_whole_ticks():
     assert pose[2] == pytest.approx(math.pi / 2, abs=0.002)
 
 
-def test_closed_loop_reaches_chained_targets_on_its_odometry():
-    """A simulated robot whose wheels turn 2 % slower than commanded: open loop misses,
-    closed loop still ends on every target, since it steers on the (exact) odometry."""
-    executor = GoalExecutor(RobotParams().geometry, mode=CLOSED_LOOP)
-    executor.add_goals([Goal(x=0.0, y=1.0, theta=math.pi / 2)] * 4)  # a 1 m square, CCW
+def square_on_slow_wheels(gains: ClosedLoopGains | None = None) -> tuple[GoalExecutor, ArcOdometry, int]:
+    """A 1 m square, CCW, closed loop, on wheels turning 2 % slower than commanded: the
+    executor, its odometry and the ticks it took."""
+    executor = GoalExecutor(RobotParams().geometry, mode=CLOSED_LOOP, gains=gains or ClosedLoopGains())
+    executor.add_goals([Goal(x=0.0, y=1.0, theta=math.pi / 2)] * 4)
     odometry = ArcOdometry(GEOMETRY)
     left_angle = right_angle = 0.0
     odometry.update(0, 0.0, 0.0)
     for k in range(1, 60 * 200):
         if executor.idle:
-            break
+            return executor, odometry, k
         left, right, _ = executor.step(k * PERIOD_NS, (odometry.x, odometry.y, odometry.theta))
         left_angle += 0.98 * left * PERIOD_NS * 1e-9
         right_angle += 0.98 * right * PERIOD_NS * 1e-9
         odometry.update(k * PERIOD_NS, left_angle, right_angle)
+    return executor, odometry, 60 * 200
+
+
+def test_closed_loop_gains_set_by_name_change_the_drive_within_their_ranges():
+    """`controller --closed-loop-gain NAME=VALUE`: softer gains take longer and still end on
+    every target; a name or value out of range is refused, naming it."""
+    assert list(CLOSED_LOOP_GAIN_RANGES) == [f.name for f in dataclasses.fields(ClosedLoopGains)]
+    for name, (low, high) in CLOSED_LOOP_GAIN_RANGES.items():
+        assert low <= getattr(ClosedLoopGains(), name) < high, name  # the defaults are settable
+    _, _, default_ticks = square_on_slow_wheels()
+    soft = ClosedLoopGains().replaced({"speed_gain": 0.5, "turn_gain": 0.5})
+    executor, odometry, soft_ticks = square_on_slow_wheels(soft)
+    assert executor.idle and executor.goals_done == 4 and math.hypot(odometry.x, odometry.y) < 0.003
+    assert soft_ticks > 1.2 * default_ticks
+    for settings, message in (({"speed_gian": 1.0}, "no closed-loop gain 'speed_gian'"),
+                              ({"speed_gain": 50.0}, "speed_gain = 50: must be in [0.1, 20)"),
+                              ({"position_tolerance": math.nan}, "position_tolerance = nan")):
+        with pytest.raises(ValueError, match=re.escape(message)):
+            ClosedLoopGains().replaced(settings)
+
+
+def test_a_bad_closed_loop_gain_flag_is_one_line():
+    for setting, says in (("speed_gain", "expected NAME=VALUE"), ("speed_gain=50", "must be in [0.1, 20)"),
+                          ("spin=1", "no closed-loop gain 'spin'")):
+        result = run_cli("controller", "--mode", "closed-loop", "--closed-loop-gain", setting)
+        assert result.returncode == 2 and result.stderr.count("\n") == 1 and says in result.stderr, result.stderr
+
+
+def test_closed_loop_reaches_chained_targets_on_its_odometry():
+    """A simulated robot whose wheels turn 2 % slower than commanded: open loop misses,
+    closed loop still ends on every target, since it steers on the (exact) odometry."""
+    executor, odometry, _ = square_on_slow_wheels()
     assert executor.idle and executor.goals_done == 4
     assert math.hypot(odometry.x, odometry.y) < 0.003
     assert math.remainder(odometry.theta, 2 * math.pi) == pytest.approx(0.0, abs=0.003)

@@ -39,7 +39,15 @@ from shared.contract.messages import (
     StateBatch,
 )
 from shared.contract.params import ParamsError, load_params
-from shared.core.goal_executor import CLOSED_LOOP, DEFAULT_CONTROL_PERIOD_TICKS, MODES, OPEN_LOOP, GoalExecutor
+from shared.core.goal_executor import (
+    CLOSED_LOOP,
+    CLOSED_LOOP_GAIN_RANGES,
+    DEFAULT_CONTROL_PERIOD_TICKS,
+    MODES,
+    OPEN_LOOP,
+    ClosedLoopGains,
+    GoalExecutor,
+)
 from shared.core.history import StampedHistory
 from shared.core.inverse_kinematics import DRIVE_WHEEL_SPEED, ROTATE_WHEEL_SPEED, GoalError, validate_goal
 from shared.core.stall import DEFAULT_STALL_TIMEOUT_S, StallWatch
@@ -76,6 +84,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stall-timeout", type=float, default=DEFAULT_STALL_TIMEOUT_S, metavar="SIM_S",
                         help="closed loop: abort the goals when one makes no progress for this long "
                              f"(default {DEFAULT_STALL_TIMEOUT_S:g} s of sim time; 0: never)")
+    parser.add_argument("--closed-loop-gain", action="append", default=[], metavar="NAME=VALUE",
+                        help="closed loop: one of its gains, repeatable ("
+                             + ", ".join(f"{name} {getattr(ClosedLoopGains(), name):g}"
+                                         for name in CLOSED_LOOP_GAIN_RANGES) + ")")
     parser.add_argument("--control-period", type=int, default=DEFAULT_CONTROL_PERIOD_TICKS, metavar="TICKS",
                         help="closed loop: ticks per control period, also its latency (default "
                              f"{DEFAULT_CONTROL_PERIOD_TICKS}; 1: every tick, on the previous tick's odometry)")
@@ -94,11 +106,29 @@ def run(args: argparse.Namespace) -> int:
     if not 0 <= args.stall_timeout <= 3600:
         raise ConfigError("--stall-timeout must be between 0 (never) and 3600 s")
     executor = GoalExecutor(params.geometry, k_f=params.k_f, k_r=params.k_r, mode=args.control_mode,
-                            drive_wheel_speed=args.drive_wheel_speed, rotate_wheel_speed=args.rotate_wheel_speed)
+                            drive_wheel_speed=args.drive_wheel_speed, rotate_wheel_speed=args.rotate_wheel_speed,
+                            gains=_closed_loop_gains(args.closed_loop_gain))
     with ServiceContext(args, "controller") as ctx:
         ControllerService(ctx.bus, ctx.keys, ctx.stop, executor, mark=not args.no_markers,
                           control_period=args.control_period, stall_timeout_s=args.stall_timeout).run()
     return 0
+
+
+def _closed_loop_gains(settings: list[str]) -> ClosedLoopGains:
+    """`--closed-loop-gain NAME=VALUE`s over the defaults; ConfigError (one line) if one is bad."""
+    values: dict[str, float] = {}
+    for setting in settings:
+        name, equals, text = setting.partition("=")
+        try:
+            if not equals:
+                raise ValueError
+            values[name.strip()] = float(text)
+        except ValueError:
+            raise ConfigError(f"--closed-loop-gain {setting!r}: expected NAME=VALUE, e.g. speed_gain=1.5") from None
+    try:
+        return ClosedLoopGains().replaced(values)
+    except ValueError as exc:
+        raise ConfigError(f"--closed-loop-gain: {exc}") from None
 
 
 class ControllerService(Node):

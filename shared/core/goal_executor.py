@@ -15,6 +15,7 @@ Speeds never exceed the seed's (3.0 rad/s drive, 0.5 rad/s rotation wheel rates)
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -43,6 +44,8 @@ Pose = tuple[float, float, float]
 
 @dataclass(frozen=True)
 class ClosedLoopGains:
+    """How the closed loop steers (the open loop's duration gains are `k_f`, `k_r`)."""
+
     position_tolerance: float = 0.001  # m
     heading_tolerance: float = 0.001  # rad
     speed_gain: float = 2.0  # 1/s: v = gain * distance left, capped
@@ -51,6 +54,31 @@ class ClosedLoopGains:
     min_turn_fraction: float = 0.07  # of the rotation rate
     steer_gain: float = 3.0  # 1/s: heading correction while driving
     steer_horizon: float = 0.05  # m: no steering this close to the point
+
+    def replaced(self, settings: dict[str, float]) -> ClosedLoopGains:
+        """These gains with `settings` (name -> value) instead; ValueError naming the
+        first that is unknown or out of its range (CLOSED_LOOP_GAIN_RANGES)."""
+        for name, value in settings.items():
+            if name not in CLOSED_LOOP_GAIN_RANGES:
+                raise ValueError(f"no closed-loop gain {name!r} (gains: {', '.join(CLOSED_LOOP_GAIN_RANGES)})")
+            low, high = CLOSED_LOOP_GAIN_RANGES[name]
+            if not (math.isfinite(value) and low <= value < high):
+                raise ValueError(f"closed-loop gain {name} = {value:g}: must be in [{low:g}, {high:g})")
+        return dataclasses.replace(self, **settings)
+
+
+# The ranges a gain may be set in, [low, high): past them a goal never ends (a tolerance finer than
+# the stepping resolves, a fraction that is no floor) or the loop oscillates at 60 Hz.
+CLOSED_LOOP_GAIN_RANGES: dict[str, tuple[float, float]] = {
+    "position_tolerance": (1e-5, 0.1),
+    "heading_tolerance": (1e-5, 0.1),
+    "speed_gain": (0.1, 20.0),
+    "min_speed_fraction": (0.0, 1.0),
+    "turn_gain": (0.1, 20.0),
+    "min_turn_fraction": (0.0, 1.0),
+    "steer_gain": (0.0, 20.0),
+    "steer_horizon": (0.0, 1.0),
+}
 
 
 @dataclass(frozen=True)
