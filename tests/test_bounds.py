@@ -9,15 +9,14 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import msgspec
 import pytest
 
-from shared.contract.messages import Clock, HistoryRequest, ServiceStats, StateBatch
-from shared.mesh.bus import Bus, RequestError
+from shared.contract.messages import Clock, ServiceStats
+from shared.mesh.bus import Bus
 from shared.mesh.lockstep import LockstepHold
 from shared.mesh.read_queries import CPU_SHARE
 from shared.mesh.session import build_config, free_port, open_session
@@ -75,43 +74,39 @@ def test_a_checkpoint_with_the_wrong_covariance_is_refused_in_one_line(tmp_path)
 
 
 def test_history_readers_in_a_loop_cost_themselves_not_the_clock(mesh: LocalMesh, tmp_path):
-    """Four readers asking 6000 rows in a loop through a closed-loop lap: the sim's reader
-    thread keeps to its share of a core (read_queries.CPU_SHARE), so the sim's own thread
-    keeps the GIL; the lap completes. (The lap's time against an unflooded one is a
-    benchmark's: `wheelmesh bench --only reads`.)"""
+    """Four readers asking 6000 rows in a loop through a closed-loop lap (the bench's
+    flooding reader: plain zenoh-python in a process of its own): the sim's reader thread
+    keeps to its share of a core (read_queries.CPU_SHARE), so the sim's own thread keeps
+    the GIL; the lap completes. (The lap's time against an unflooded one is a benchmark's:
+    `wheelmesh bench --only reads`.) The odometry fetches nothing. Then the reader is killed, its queries left in the
+    sim's queue, and the sim stops cleanly: it used to abort (-6, "exception not rethrown"), its
+    reader thread still inside Zenoh's reply as the interpreter ended."""
     sim = mesh.start_sim()
-    for service, *args in (("odometry",), ("controller", "--mode", "closed-loop"),
-                           ("markers", "--file", str(tmp_path / "markers.jsonl"))):
-        mesh.start(service, *args)
+    odometry = mesh.start("odometry")
+    mesh.start("controller", "--mode", "closed-loop")
+    mesh.start("markers", "--file", str(tmp_path / "markers.jsonl"))
     mesh.wait_until_answering("sim", "odometry", "controller", "markers")
-    done, answered, busy = threading.Event(), [0], [0]
-
-    def read_in_a_loop() -> None:
-        while not done.is_set():
-            try:
-                mesh.bus.request(mesh.keys.sim_history, HistoryRequest(after_stamp_ns=-1, max_rows=6000), StateBatch,
-                                 timeout=10)
-                answered[0] += 1
-            except RequestError as exc:
-                busy[0] += "busy" in str(exc)
-
-    readers = [threading.Thread(target=read_in_a_loop) for _ in range(4)]
-    for reader in readers:
-        reader.start()
-    started, cpu_before = time.monotonic(), reader_cpu_s(sim.proc.pid)
+    flood = subprocess.Popen([sys.executable, "-m", "services.tools.bench.reads", "--flood", mesh.endpoint,
+                              "--readers", "4"], cwd=REPO, stdout=subprocess.PIPE, text=True)
     try:
+        assert flood.stdout.readline().strip() == "open"
+        started, cpu_before = time.monotonic(), reader_cpu_s(sim.proc.pid)
         mission = run_cli("mission", "boxes", "--laps", "1", "--connect", mesh.endpoint, "--run-dir", str(tmp_path))
         wall, cpu = time.monotonic() - started, reader_cpu_s(sim.proc.pid) - cpu_before
     finally:
-        done.set()
-        for reader in readers:
-            reader.join()
+        flood.kill()  # gone at once, its queries under way
+        flood.wait(timeout=30)
     assert mission.returncode == 0, mission.stderr[-2000:]
-    assert answered[0] > 0
+    assert cpu > 0, "the sim's reader thread answered nothing"
     share = cpu / wall
     assert share < 3 * CPU_SHARE, f"the sim's reader thread took {share:.0%} of a core"
-    print(f"one lap with four history readers in a loop: {wall:.1f} s; {answered[0]} replies of up to 6000 rows, "
-          f"{busy[0]} answered busy; the sim's reader thread took {share:.1%} of a core")
+    assert sim.stop() == 0, sim.output[-2000:]
+    # The rows a closed loop follows come in order on one key (`@lockstep/state`): the
+    # odometry never fetches any, a query on the critical path that would queue behind the
+    # flood (8 to 37 a lap before, each up to a reply's wait).
+    assert "caught up on" not in odometry.output, odometry.output[-2000:]
+    print(f"one lap with four history readers in a loop: {wall:.1f} s; the sim's reader thread took {share:.1%} "
+          "of a core")
 
 
 def reader_cpu_s(pid: int) -> float:

@@ -406,8 +406,9 @@ def test_the_sim_steps_to_the_smallest_promise_and_never_past_it(bus, sim):
 
 def test_a_closed_loops_rows_go_at_once_to_its_own_key_and_to_everyone_at_batch_rate(bus, sim):
     """A participant that asks to be woken (`wake_ns`) gets the rows on `@lockstep/state`
-    when the sim reaches the stamp and before the sim waits on it alone; `state` (every
-    consumer's) carries them all at batch rate, or before a wait on anyone else."""
+    when the sim reaches the stamp and before the sim waits on it alone, every row once
+    and in order; `state` (every consumer's) carries them all at batch rate, or before a
+    wait on anyone else."""
     bus.set_token(KEYS.lockstep_participant("controller"), True)
     bus.put(KEYS.lockstep_horizon("controller"), Horizon(until_ns=stamp(12), wake_ns=stamp(6)))
     run_to_the_promise_and_wait(sim)
@@ -418,7 +419,10 @@ def test_a_closed_loops_rows_go_at_once_to_its_own_key_and_to_everyone_at_batch_
     bus.put(KEYS.lockstep_horizon("controller"), Horizon(until_ns=stamp(40), wake_ns=stamp(18)))
     run_to_the_promise_and_wait(sim)
     assert [b.tick for b in bus.published[KEYS.state]][1:] == [list(range(1, 31))]  # a full batch
-    assert [b.tick for b in bus.published[KEYS.lockstep_state]][2:] == [list(range(13, 19)), list(range(31, 41))]
+    # The rows a full `state` batch carried after the wake go on `@lockstep/state` too, with
+    # the next woken rows: in order on one key, the odometry never finds a gap to fetch.
+    assert [b.tick for b in bus.published[KEYS.lockstep_state]][2:] == [list(range(13, 19)), list(range(19, 41))]
+    assert sim.robots[0].history.answer(HistoryRequest(after_stamp_ns=-1, max_rows=100)).tick == list(range(41))
     bus.set_token(KEYS.lockstep_participant("driver"), True)  # no wake: it follows `state`
     bus.put(KEYS.lockstep_horizon("controller"), Horizon(until_ns=stamp(50), wake_ns=stamp(45)))
     bus.put(KEYS.lockstep_horizon("driver"), Horizon(until_ns=stamp(44)))

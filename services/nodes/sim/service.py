@@ -58,6 +58,7 @@ from shared.contract.messages import (
     StateBatch,
     WheelCommand,
     reset_pose_problem,
+    rows_after,
 )
 from shared.contract.params import NOMINAL_RADIUS, NOMINAL_SEPARATION
 from shared.contract.realism import Realism
@@ -135,9 +136,9 @@ class _Rows:
         self._rows.append((stamp_ns, tick, positions[0], positions[1], velocities[0], velocities[1],
                            x, y, theta, v, omega, applied[0], applied[1], contacts))
 
-    def batch(self, joints: list[str], epoch: int, first: int = 0) -> StateBatch:
-        """The rows from `first` on (at least one) as one batch."""
-        columns = [list(column) for column in zip(*self._rows[first:], strict=True)]
+    def batch(self, joints: list[str], epoch: int) -> StateBatch:
+        """The rows (at least one) as one batch."""
+        columns = [list(column) for column in zip(*self._rows, strict=True)]
         return StateBatch(joints=joints, epoch=epoch, **dict(zip(self.FIELDS, columns, strict=True)))
 
     def clear(self) -> None:
@@ -190,9 +191,11 @@ class SimRobot:
         self.command_stamp_ns = -1  # the newest stamp a received cmd/wheels carried
         self.schedule = CommandSchedule()
         self.commanders: set[str] = set()  # participants whose promises carry commands
-        self.rows = _Rows()
-        self.woken_sent = 0  # of `rows`, those already sent on `@lockstep/state`
+        self.rows = _Rows()  # not yet sent on `state`
+        self.unwoken = _Rows()  # not yet sent on `@lockstep/state`
+        self.woken_since_flush = False
         self.history = BatchHistory(StateBatch)  # the recent batches, for `sim/history`
+        self.history_until = -1  # the newest stamp in it: a row goes out twice, and in it once
         self.newest: tuple | None = None  # the newest row, for publishing it again
         self.applied = (0.0, 0.0)  # the wheel rates of the step that ends at the next row
         self.state_pub = bus.publisher(keys.state)
@@ -314,6 +317,10 @@ class Simulator(Node):
             self.advance()
         self.flush()
         self.log.info("stopped at tick %d, sim time %.3f s", self.tick, self.stamp_ns * 1e-9)
+        # A reply under way ends before the session closes under it: a reader thread left
+        # inside Zenoh's reply as the interpreter ends aborts the process (SIGABRT, "FATAL:
+        # exception not rethrown"; seen at every stop after a read flood).
+        self.reads.join()
 
     def advance(self) -> None:
         """One control period: apply the commands, step the physics, record the new state
@@ -327,11 +334,10 @@ class Simulator(Node):
         self.tick += 1
         for robot in self.robots:
             self.record(robot)
-        woken = self._woken()  # (a full batch carries a woken stamp's rows too)
+        if self._woken():
+            self.publish_woken()
         if len(self.robots[0].rows) >= self.pacing.batch_ticks:
             self.flush()
-        elif woken:
-            self.publish_woken()
 
     def _woken(self) -> bool:
         """Has the sim reached a stamp a participant wants the state of at once?"""
@@ -532,35 +538,54 @@ class Simulator(Node):
         robot.newest = (self.stamp_ns, self.tick, positions, velocities, (x, y, wrap_angle(theta), v, omega),
                         robot.applied, body.contacts())
         robot.rows.add(*robot.newest)
+        robot.unwoken.add(*robot.newest)
 
     def flush(self) -> None:
         """Publish each robot's pending rows as one batch, and its newest on the per-tick keys."""
+        # A closed loop follows `@lockstep/state` (it asked to be woken in this batch, or
+        # waits to be): the rows it has not had there stay for the next woken batch, so
+        # that they come in order on one key. Had they come only in this batch, on another
+        # key, they could arrive after the next woken rows (Zenoh keeps order per key; each
+        # subscription hands over on a thread of its own), and the odometry would fetch
+        # them from the history: a query on the critical path, 8 to 37 times a closed-loop
+        # lap, each queued behind any read flood.
+        following = bool(self.wake)
         for robot in self.robots:
+            if not (following or robot.woken_since_flush):
+                robot.unwoken.clear()
+            robot.woken_since_flush = False
             if not len(robot.rows):
                 continue
             batch = robot.rows.batch(robot.joint_names, self.epoch)
-            payload = robot.state_pub.put(batch)
-            if robot.woken_sent == 0:
-                robot.history.add(batch, payload)
-            elif robot.woken_sent < len(robot.rows):  # the history has the rows sent on `@lockstep/state`
-                rest = robot.rows.batch(robot.joint_names, self.epoch, robot.woken_sent)
-                robot.history.add(rest, encode(rest))
+            self._keep(robot, batch, robot.state_pub.put(batch))
             robot.rows.clear()
-            robot.woken_sent = 0
             self._publish_per_tick(robot)
 
     def publish_woken(self) -> None:
-        """Each robot's pending rows not sent there yet on `@lockstep/state`, for those that
-        asked to be woken (the odometry and a closed loop); they stay pending for the next
-        `state` batch, so every other consumer gets them at batch rate. In a closed loop
-        this is what goes out every control period: about a third of the deliveries a
-        `state` batch and the per-tick keys to every consumer cost."""
+        """Each robot's rows not sent yet on `@lockstep/state`, for those that asked to be
+        woken (the odometry and a closed loop); they go on `state` too, in its next batch,
+        so every other consumer gets them at batch rate. In a closed loop this is what goes
+        out every control period: about a third of the deliveries a `state` batch and the
+        per-tick keys to every consumer cost."""
         for robot in self.robots:
-            if robot.woken_sent < len(robot.rows):
-                batch = robot.rows.batch(robot.joint_names, self.epoch, robot.woken_sent)
+            if len(robot.unwoken):
+                batch = robot.unwoken.batch(robot.joint_names, self.epoch)
                 # In the history at once: an odometry restarted meanwhile fetches them from there.
-                robot.history.add(batch, robot.woken_pub.put(batch))
-                robot.woken_sent = len(robot.rows)
+                self._keep(robot, batch, robot.woken_pub.put(batch))
+                robot.unwoken.clear()
+                robot.woken_since_flush = True
+
+    @staticmethod
+    def _keep(robot: SimRobot, batch: StateBatch, payload: bytes) -> None:
+        """The rows of a batch just published that the history lacks, into it."""
+        if batch.stamp_ns[0] > robot.history_until:
+            robot.history.add(batch, payload)
+        elif batch.stamp_ns[-1] > robot.history_until:
+            rest = rows_after([batch], robot.history_until, len(batch.stamp_ns))
+            robot.history.add(rest, encode(rest))
+        else:
+            return
+        robot.history_until = batch.stamp_ns[-1]
 
     def publish_again(self) -> None:
         """The newest rows once more (for a newcomer, or a lost batch): with the rows still

@@ -10,6 +10,7 @@ is the flooding reader on its own: plain zenoh-python, no wheelmesh code, as the
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import subprocess
 import sys
@@ -121,6 +122,9 @@ def _flood(endpoint: str, readers: int) -> None:
     print("open", flush=True)
     stop.wait()
     print(replies[0], flush=True)
+    # The asking threads are inside Zenoh's get: the interpreter's end would tear them down
+    # there and abort the process ("FATAL: exception not rethrown"). Nothing is left to do.
+    os._exit(0)
 
 
 if __name__ == "__main__":
