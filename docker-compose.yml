@@ -11,6 +11,10 @@
 # services' user and drops to it; the others wait for its health check.
 #   docker compose --profile ros2 up --build   # with the ROS 2 bridge on the host's network (DDS discovery)
 # From the host, e.g. a read-only tap: any command with --secure secrets --connect tls/127.0.0.1:7447.
+# Across hosts, a share of the services per host (docs/deploy.md): on the hub's host A,
+#   WHEELMESH_HOST=<A's address> docker compose up router sim
+# and on another, with a copy of A's ./secrets owned by 1000:1000,
+#   WHEELMESH_HUB=tls/<A's address>:7447 docker compose up --no-deps odometry controller ...
 x-service: &service
   build: .
   image: wheelmesh:latest
@@ -32,7 +36,7 @@ services:
     user: "0:0"  # only to write the secrets and hand them over: it runs as 1000:1000 before it listens
     depends_on: {}
     command: ["router", "--secure", "/secrets", "--listen", "tls/0.0.0.0:7447", "--make-secrets",
-              "--run-as", "1000:1000", "--hand-over", "/app/runs/compose"]
+              "--host", "${WHEELMESH_HOST:-127.0.0.1}", "--run-as", "1000:1000", "--hand-over", "/app/runs/compose"]
     volumes:
       - ./runs:/app/runs
       - ./secrets:/secrets
@@ -42,11 +46,13 @@ services:
       timeout: 3s
       retries: 120
     ports:
-      - "127.0.0.1:${WHEELMESH_PORT:-7447}:7447"  # the host's port: WHEELMESH_PORT if 7447 is taken
+      # The host's port, on its loopback: WHEELMESH_PORT if 7447 is taken, WHEELMESH_HOST for
+      # the address other hosts reach (which the secrets then name too).
+      - "${WHEELMESH_HOST:-127.0.0.1}:${WHEELMESH_PORT:-7447}:7447"
 
   sim:
     <<: *service
-    command: ["sim", "--secure", "/secrets", "--zenoh-mode", "client", "--connect", "tls/router:7447",
+    command: ["sim", "--secure", "/secrets", "--zenoh-mode", "client", "--connect", "${WHEELMESH_HUB:-tls/router:7447}",
               "--lockstep", "--realtime-factor", "0"]
     volumes:
       - ./runs:/app/runs
@@ -56,7 +62,7 @@ services:
 
   odometry:
     <<: *service
-    command: ["odometry", "--secure", "/secrets", "--zenoh-mode", "client", "--connect", "tls/router:7447"]
+    command: ["odometry", "--secure", "/secrets", "--zenoh-mode", "client", "--connect", "${WHEELMESH_HUB:-tls/router:7447}"]
     volumes:
       - ./runs:/app/runs
       - ./secrets/ca.pem:/secrets/ca.pem:ro
@@ -65,7 +71,7 @@ services:
 
   controller:
     <<: *service
-    command: ["controller", "--secure", "/secrets", "--zenoh-mode", "client", "--connect", "tls/router:7447",
+    command: ["controller", "--secure", "/secrets", "--zenoh-mode", "client", "--connect", "${WHEELMESH_HUB:-tls/router:7447}",
               "--mode", "open-loop"]
     volumes:
       - ./runs:/app/runs
@@ -75,7 +81,7 @@ services:
 
   markers:
     <<: *service
-    command: ["markers", "--secure", "/secrets", "--zenoh-mode", "client", "--connect", "tls/router:7447",
+    command: ["markers", "--secure", "/secrets", "--zenoh-mode", "client", "--connect", "${WHEELMESH_HUB:-tls/router:7447}",
               "--file", "runs/compose/markers.jsonl"]
     volumes:
       - ./runs:/app/runs
@@ -85,7 +91,7 @@ services:
 
   recorder:
     <<: *service
-    command: ["recorder", "--secure", "/secrets", "--zenoh-mode", "client", "--connect", "tls/router:7447",
+    command: ["recorder", "--secure", "/secrets", "--zenoh-mode", "client", "--connect", "${WHEELMESH_HUB:-tls/router:7447}",
               "--save", "runs/compose/mission.rrd"]
     volumes:
       - ./runs:/app/runs
@@ -104,7 +110,7 @@ services:
       markers: {condition: service_started}
       recorder: {condition: service_started}
     command: ["mission", "boxes", "--laps", "${WHEELMESH_LAPS:-10}", "--secure", "/secrets",
-              "--zenoh-mode", "client", "--connect", "tls/router:7447", "--run-dir", "runs/compose"]
+              "--zenoh-mode", "client", "--connect", "${WHEELMESH_HUB:-tls/router:7447}", "--run-dir", "runs/compose"]
     volumes:
       - ./runs:/app/runs
       - ./secrets/ca.pem:/secrets/ca.pem:ro
@@ -125,7 +131,7 @@ services:
     image: wheelmesh-ros2:latest
     network_mode: host
     command: ["ros2", "--secure", "/secrets", "--zenoh-mode", "client", "--connect",
-              "tls/127.0.0.1:${WHEELMESH_PORT:-7447}"]
+              "tls/${WHEELMESH_HOST:-127.0.0.1}:${WHEELMESH_PORT:-7447}"]
     volumes:
       - ./runs:/app/runs
       - ./secrets/ca.pem:/secrets/ca.pem:ro

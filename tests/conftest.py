@@ -148,7 +148,8 @@ def run_up_and_mission(tmp_path: Path, *up_args: str, laps: int = 1,
                         tmp_path / "up.log")
     tap = None
     try:
-        wait_for(lambda: "running; run directory" in up.output, timeout=60, what="wheelmesh up")
+        wait_for(lambda: "running; run directory" in up.output or not up.alive(), timeout=60, what="wheelmesh up")
+        assert up.alive(), up.output[-3000:]  # it said why it stopped: at once, not after the wait
         tap = Tap(endpoint)
         mission = run_cli("mission", "boxes", "--laps", str(laps), "--connect", endpoint, "--run-dir", str(run_dir))
         assert mission.returncode == 0, mission.stderr[-3000:]

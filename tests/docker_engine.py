@@ -92,13 +92,18 @@ def storage_driver() -> str:
 
 
 @contextmanager
-def docker_engine(root: Path) -> Iterator[DockerEngine]:
+def docker_engine(root: Path, *, namespace: str | None = None, keep_data: bool = False) -> Iterator[DockerEngine]:
+    """A daemon whose images and containers live under `root` (removed at the end unless
+    `keep_data`: a later daemon on the same root finds the images built), in the network
+    namespace `namespace` if given (an emulated host: its containers' traffic leaves by it)."""
     install_missing()
     root.mkdir(parents=True, exist_ok=True)
     engine = DockerEngine(root)
-    log = (root / "dockerd.log").open("wb")
+    log = (root / "dockerd.log").open("ab")
+    # nsenter, not `ip netns exec`: that remounts /sys, hiding the cgroups the daemon needs.
+    in_namespace = ["nsenter", f"--net=/run/netns/{namespace}"] if namespace else []
     daemon = subprocess.Popen(
-        ["dockerd", "--data-root", str(root / "data"), "--exec-root", str(root / "exec"),
+        [*in_namespace, "dockerd", "--data-root", str(root / "data"), "--exec-root", str(root / "exec"),
          "--pidfile", str(root / "docker.pid"), "--host", f"unix://{engine.socket}", "--storage-driver",
          storage_driver()],
         stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
@@ -118,4 +123,5 @@ def docker_engine(root: Path) -> Iterator[DockerEngine]:
             daemon.kill()
             daemon.wait()
         log.close()
-        shutil.rmtree(root / "data", ignore_errors=True)
+        if not keep_data:
+            shutil.rmtree(root / "data", ignore_errors=True)

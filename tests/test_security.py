@@ -32,7 +32,7 @@ from shared.contract.messages import (
 )
 from shared.mesh.access_control import ROLES
 from shared.mesh.bus import Bus, RequestError, encode
-from shared.mesh.session import ZenohConfigError, build_config, free_port, open_session
+from shared.mesh.session import ZenohConfigError, build_config, certificate_hosts, free_port, open_session
 from tests.conftest import REPO, run_cli, wait_for
 
 pytestmark = pytest.mark.integration
@@ -218,6 +218,35 @@ def test_secure_flags_that_cannot_work_stop_with_one_line(tmp_path: Path):
     router = run_cli("router", "--secure", str(tmp_path / "s"), "--listen", "tls/127.0.0.1:0", timeout=60)
     assert router.returncode == 2 and router.stderr.count("\n") == 1, router.stderr
     assert f"{tmp_path / 's' / 'ca.key'}: the CA's key is in the router's --secure folder" in router.stderr
+
+
+def test_a_router_makes_secrets_naming_its_host_and_refuses_ones_that_do_not(tmp_path: Path):
+    """Compose's router on a host the others reach by address (docs/deploy.md): its secrets
+    must name that address, or every service of another host is refused by TLS."""
+    secrets, log = tmp_path / "s", tmp_path / "router.log"
+    with log.open("wb") as out:
+        router = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", "router", "--secure", str(secrets), "--make-secrets",
+             "--host", "10.9.8.7", "--listen", f"tls/127.0.0.1:{free_port()}"],
+            cwd=REPO, stdout=out, stderr=subprocess.STDOUT)
+    try:
+        wait_for(lambda: "routing; listening" in log.read_text() or router.poll() is not None, timeout=60,
+                 what="the router up")
+    finally:
+        router.terminate()
+        router.wait(timeout=30)
+    output = log.read_text()
+    assert router.returncode == 0, output
+    assert "for localhost, 127.0.0.1, ::1, sim, router, 10.9.8.7 (no CA key kept)" in output
+    for role in ROLES:
+        named = certificate_hosts(x509.load_pem_x509_certificate((secrets / f"{role}.pem").read_bytes()))
+        assert {"10.9.8.7", "localhost", "router"} <= set(named), role
+    other = run_cli("router", "--secure", str(secrets), "--make-secrets", "--host", "robot.lan", "--listen",
+                    "tls/127.0.0.1:0", timeout=60)
+    assert other.returncode == 2 and other.stderr.count("\n") == 1, other.stderr
+    assert f"name localhost, sim, router, 127.0.0.1, ::1, 10.9.8.7, not robot.lan: delete {secrets}" in other.stderr
+    alone = run_cli("router", "--secure", str(secrets), "--host", "robot.lan", timeout=60)
+    assert alone.returncode == 2 and "give both" in alone.stderr and alone.stderr.count("\n") == 1
 
 
 def _newest(samples: queue.SimpleQueue):

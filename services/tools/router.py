@@ -16,9 +16,11 @@ import argparse
 import os
 from pathlib import Path
 
+from cryptography import x509
+
 from services.tools.certificates import CA_KEY, HOSTS, VALID_DAYS, subject_names, write_secrets
 from shared.mesh.node import ConfigError, ServiceContext, add_service_arguments
-from shared.mesh.session import CA_CERTIFICATE
+from shared.mesh.session import CA_CERTIFICATE, canonical_host, certificate_hosts
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -26,6 +28,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.set_defaults(mode="router")
     parser.add_argument("--make-secrets", action="store_true",
                         help="write the secrets into the --secure DIR first when it has none (no CA key is kept)")
+    parser.add_argument("--host", action="append", default=[], metavar="NAME|IP",
+                        help="with --make-secrets: a name or address other hosts reach this router by, repeatable "
+                             f"(always: {', '.join(HOSTS)}); secrets already there must name it")
     parser.add_argument("--run-as", metavar="UID:GID", default=None,
                         help="started as root: hand the secrets and every --hand-over DIR to this user, then run as it")
     parser.add_argument("--hand-over", action="append", default=[], type=Path, metavar="DIR",
@@ -42,17 +47,37 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"{Path(args.secure) / CA_KEY}: the CA's key is in the router's --secure folder, and the "
                           f"router never needs it: move it off this host's mesh folders (e.g. `mv "
                           f"{Path(args.secure) / CA_KEY} ~/wheelmesh-{CA_KEY}`) and start again")
-    if args.make_secrets and not (Path(args.secure) / CA_CERTIFICATE).exists():
-        directory = Path(args.secure)
-        directory.mkdir(parents=True, exist_ok=True)
-        write_secrets(directory, subject_names(list(HOSTS)), days=VALID_DAYS, keep_ca_key=False)
-        print(f"wheelmesh router: wrote the secrets of a secure mesh to {directory} (no CA key kept)", flush=True)
+    if args.host and not args.make_secrets:
+        raise ConfigError("--host names the hosts of the secrets --make-secrets writes: give both")
+    if args.make_secrets:
+        _make_secrets(Path(args.secure), hosts=list(dict.fromkeys([*HOSTS, *args.host])))
     if user is not None:
         _drop_to(user, [Path(args.secure)] if args.secure else [], args.hand_over)
     with ServiceContext(args, "router", hub=True) as ctx:
         ctx.log.info("routing; listening on %s", args.listen or "the default endpoint")
         ctx.stop.wait()
     return 0
+
+
+def _make_secrets(directory: Path, hosts: list[str]) -> None:
+    """The secrets naming `hosts`, written when `directory` has none; ones already there
+    must name every host, or the services of another host would be refused by TLS."""
+    if (directory / CA_CERTIFICATE).exists():
+        certificate = directory / "router.pem"
+        try:
+            named = certificate_hosts(x509.load_pem_x509_certificate(certificate.read_bytes()))
+        except (OSError, ValueError) as exc:
+            raise ConfigError(f"--make-secrets: {certificate} cannot be read ({exc})") from None
+        missing = [host for host in map(canonical_host, hosts) if host not in named]
+        if missing:
+            raise ConfigError(f"--make-secrets --host {' '.join(missing)}: the secrets already in {directory} name "
+                              f"{', '.join(named)}, not {', '.join(missing)}: delete {directory} to have new ones "
+                              "written (every host's services then need a copy)")
+        return
+    directory.mkdir(parents=True, exist_ok=True)
+    write_secrets(directory, subject_names(hosts), days=VALID_DAYS, keep_ca_key=False)
+    print(f"wheelmesh router: wrote the secrets of a secure mesh to {directory}, for {', '.join(hosts)} "
+          "(no CA key kept)", flush=True)
 
 
 def _parse_user(text: str) -> tuple[int, int]:

@@ -23,10 +23,12 @@ import ipaddress
 import json
 import logging
 import os
+import random
 import socket
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import zenoh
 from cryptography import x509
@@ -296,14 +298,9 @@ def _check_named(endpoint: str, certificate: x509.Certificate, secrets: str) -> 
     host = _endpoint_host(endpoint)
     if host is None:
         return
-    try:
-        names = certificate.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
-    except x509.ExtensionNotFound as exc:
-        raise ZenohConfigError(f"--secure {secrets}: its certificates name no host ({exc})") from exc
-    named = [str(n) for n in names.get_values_for_type(x509.DNSName)]
-    named += [str(n) for n in names.get_values_for_type(x509.IPAddress)]
-    with contextlib.suppress(ValueError):  # an address in its canonical form, as the names list it
-        host = str(ipaddress.ip_address(host))
+    host, named = canonical_host(host), certificate_hosts(certificate)
+    if not named:
+        raise ZenohConfigError(f"--secure {secrets}: its certificates name no host")
     if host not in named:
         raise ZenohConfigError(
             f"--secure {secrets}: its certificates name {', '.join(named)}, not {host} (the hub's host in "
@@ -311,11 +308,54 @@ def _check_named(endpoint: str, certificate: x509.Certificate, secrets: str) -> 
             f"--host {host}`, and give every host a copy")
 
 
+def certificate_hosts(certificate: x509.Certificate) -> list[str]:
+    """The host names and addresses a certificate is valid for, addresses in canonical form."""
+    try:
+        names = certificate.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    except x509.ExtensionNotFound:
+        return []
+    return [str(n) for n in names.get_values_for_type(x509.DNSName)] + [
+        str(n) for n in names.get_values_for_type(x509.IPAddress)]
+
+
+def canonical_host(host: str) -> str:
+    """An address in its canonical form, as `certificate_hosts` lists it; a name as given."""
+    with contextlib.suppress(ValueError):
+        return str(ipaddress.ip_address(host))
+    return host
+
+
 def free_port() -> int:
-    """A TCP port on loopback that nothing listens on right now."""
-    with socket.socket() as sock:
+    """A TCP port on loopback that nothing listens on right now, below the kernel's
+    ephemeral range: a port the kernel hands out meanwhile (a peer's `:0` listener, an
+    outgoing connection) can never be it. One taken from the range itself was, now and
+    then, between this call and the listener's bind: a sim's `Address already in use` with
+    two meshes starting at once."""
+    lowest_ephemeral = _lowest_ephemeral_port()
+    for _ in range(FREE_PORT_TRIES if lowest_ephemeral > FREE_PORTS_FROM + 1000 else 0):
+        port = _port_picker.randrange(FREE_PORTS_FROM, lowest_ephemeral)
+        with socket.socket() as sock:
+            try:
+                sock.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    with socket.socket() as sock:  # no room below the range, or all of it taken: any free one
         sock.bind(("127.0.0.1", 0))
         return sock.getsockname()[1]
+
+
+FREE_PORTS_FROM = 10_000
+FREE_PORT_TRIES = 100
+_port_picker = random.SystemRandom()  # its own: a seeded `random` (a test's, a noise model's) stays as it was
+
+
+def _lowest_ephemeral_port() -> int:
+    """The first of the ports the kernel picks on its own (Linux's default where unknown)."""
+    try:
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768
 
 
 def open_session(config: zenoh.Config, *, stop: threading.Event | None = None) -> zenoh.Session:
