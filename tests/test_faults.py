@@ -22,10 +22,20 @@ def test_a_payload_above_the_limit_is_dropped_before_decoding_and_counted(mesh: 
     mesh.start_sim()
     mesh.start("odometry")
     mesh.wait_until_answering("sim", "odometry")
-    mesh.bus.session.put(mesh.keys.state, bytes(MAX_PAYLOAD_BYTES + 1))
-    stats = wait_for(lambda: (s := mesh.bus.request(mesh.keys.stats("odometry"), None, ServiceStats)).malformed
-                     and s, timeout=10, what="the odometry's count")
-    assert stats.malformed == {f"{mesh.keys.state} (oversized)": 1}
+    sent = 0
+
+    def counted() -> ServiceStats | None:
+        # Put again until one is counted: a put made while the test's session and the
+        # odometry are still linking can find no subscriber (it is lost, not counted).
+        nonlocal sent
+        mesh.bus.session.put(mesh.keys.state, bytes(MAX_PAYLOAD_BYTES + 1))
+        sent += 1
+        stats = mesh.bus.request(mesh.keys.stats("odometry"), None, ServiceStats)
+        return stats if stats.malformed else None
+
+    stats = wait_for(counted, timeout=10, interval=0.5, what="the odometry's count")
+    assert list(stats.malformed) == [f"{mesh.keys.state} (oversized)"]
+    assert 1 <= stats.malformed[f"{mesh.keys.state} (oversized)"] <= sent
     assert mesh.services["odometry"].alive()
 
 
