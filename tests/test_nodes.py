@@ -794,3 +794,35 @@ def test_the_mission_ends_at_the_tick_its_last_goal_ended_whatever_statuses_arri
     summary = mission.drive(plan, started)
     assert [m.stamp_ns for m in marks] == [started.start_ns, ended_ns + int(SETTLE_S * 1e9)]
     assert summary.final.stamp_ns == ended_ns + int(SETTLE_S * 1e9)
+
+
+def test_a_mission_whose_drives_have_no_marker_names_them_and_is_not_whole(monkeypatch, tmp_path):
+    """A controller whose marks never reached the marker recorder (a pair left unlinked
+    after a cut) lost the drives' markers; the mission still ended 0 with one marker. Its
+    summary now names the drives without one, and the mission ends in an error that does."""
+    from services.tools import boxes_mission
+    from services.tools.boxes_mission import BoxesMission, MissionPlan, MissionStart, incomplete_mission
+    from shared.contract.messages import ControllerStatus, Goal, GoalsReply, Marker, MarkerList, Pose2D
+
+    monkeypatch.setattr(boxes_mission, "MARKERS_TIMEOUT_S", 0.2)
+    fake = FakeBus()
+    mission = BoxesMission(fake, KEYS, progress=lambda _line: None)
+    fake.responders[KEYS.markers_mark] = lambda request: Marker(index=0, stamp_ns=request.stamp_ns,
+                                                                label=request.label, odom=Pose2D(), truth=Pose2D())
+    fake.responders[KEYS.markers] = lambda _request: MarkerList(markers=[
+        Marker(index=0, stamp_ns=2_000_000_000, label="lap 1 leg 1", odom=Pose2D(), truth=Pose2D())])
+    goals = [Goal(x=1.0, y=0.0, label="lap 1 leg 1"), Goal(x=1.0, y=1.0, label="lap 1 leg 2")]
+    plan = MissionPlan(laps=1, goals=goals, timeout_s=10.0, ready_timeout_s=10.0, markers_before=0)
+    started = MissionStart(start_ns=1_000_000_000, odom_start=(0.0, 0.0, 0.0),
+                           reply=GoalsReply(accepted=2, queue_length=2, goals_total=2, instance=7))
+    for stamp_ns in (3_000_000_000, 4_000_000_000):  # the drives done, then time for the settled end
+        fake.put(KEYS.controller_status, ControllerStatus(
+            stamp_ns=stamp_ns, mode="open-loop", queue_length=0, current_action="idle", goals_done=2,
+            goals_total=2, actions_done=4, left=0.0, right=0.0, instance=7))
+    summary = mission.drive(plan, started)
+    assert summary.markers_missing == ["lap 1 leg 2"]
+    error = incomplete_mission(summary, tmp_path / "summary.json")
+    assert error is not None and "no marker for 1 drive(s) after 0.2 s: lap 1 leg 2" in error
+    whole = msgspec.structs.replace(summary, markers_missing=[])
+    assert incomplete_mission(whole, tmp_path / "summary.json") is None
+    assert "markers_missing" not in msgspec.json.decode(msgspec.json.encode(whole))  # the usual summary, unchanged

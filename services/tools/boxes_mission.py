@@ -20,6 +20,7 @@ import sys
 import time
 import uuid
 from dataclasses import dataclass
+from pathlib import Path
 
 import msgspec
 
@@ -42,7 +43,7 @@ from shared.contract.messages import (
     ResetRequest,
     SimInfo,
 )
-from shared.contract.summary import Instant, MissionSummary, summarise
+from shared.contract.summary import FleetSummary, Instant, MissionSummary, missing_markers, summarise
 from shared.mesh.bus import Bus
 from shared.mesh.lockstep import LockstepHold
 from shared.mesh.node import ConfigError
@@ -205,7 +206,9 @@ class BoxesMission:
         recorded = self._drive_markers(goals, plan.markers_before)
         markers = [m for m in recorded if m.label not in (START_LABEL, END_LABEL)]
         summary = summarise(plan.laps, initial, final, markers, watch.status.mode, wall)
-        return msgspec.structs.replace(summary, robot=self.keys.robot, start_leg=self.start.first_leg)
+        missing = [goal.label for goal in goals if goal.label not in {m.label for m in recorded}]
+        return msgspec.structs.replace(summary, robot=self.keys.robot, start_leg=self.start.first_leg,
+                                       markers_missing=missing)
 
     def _instant_at(self, stamp_ns: int, label: str, timeout: float) -> Instant:
         """A marker (true and odometry pose) of the tick at `stamp_ns`, once it has passed."""
@@ -229,7 +232,7 @@ class BoxesMission:
     def _drive_markers(self, goals: list, markers_before: int) -> list[Marker]:
         """The markers of this mission, once every drive has one (a marker recorder or an
         odometry that was restarted can still be catching up); after MARKERS_TIMEOUT_S
-        what there is, with a line naming what is missing."""
+        what there is (the summary names what is missing)."""
         deadline = time.monotonic() + MARKERS_TIMEOUT_S
         while True:
             recorded = self._request(self.keys.markers, None, MarkerList, MARKERS_TIMEOUT_S).markers[markers_before:]
@@ -237,7 +240,6 @@ class BoxesMission:
             if not missing:
                 return recorded
             if time.monotonic() > deadline:
-                self.progress(f"mission: no marker for {len(missing)} drive(s): {', '.join(sorted(missing))}")
                 return recorded
             if self.bus.stop.wait(0.1):
                 raise Interrupted("mission: stopped while waiting for the markers")
@@ -251,6 +253,16 @@ class BoxesMission:
                       f"sim {sim:7.1f} s  wall {wall:6.1f} s  x{sim / wall if wall > 0 else 0:5.1f} real time  "
                       f"{status.current_action}")
 
+
+
+def incomplete_mission(summary: MissionSummary | FleetSummary, path: Path) -> str | None:
+    """The error a mission whose drives lack markers ends with (None if whole): the marks of
+    a controller that never reached the marker recorder are lost, and exit 0 would hide it."""
+    missing = missing_markers(summary)
+    if not missing:
+        return None
+    return (f"no marker for {len(missing)} drive(s) after {MARKERS_TIMEOUT_S:g} s: {', '.join(missing)}; "
+            f"the marker recorder never recorded them ({path} has the rest of the mission)")
 
 
 def expected_wall_s(laps: int, realtime_factor: float) -> float:

@@ -16,7 +16,13 @@ import threading
 
 import msgspec
 
-from services.tools.boxes_mission import BoxesMission, add_mission_arguments, check_mission_arguments, print_report
+from services.tools.boxes_mission import (
+    BoxesMission,
+    add_mission_arguments,
+    check_mission_arguments,
+    incomplete_mission,
+    print_report,
+)
 from services.tools.calibration import calibrate
 from services.tools.fleet_mission import FleetMission, print_fleet_report
 from services.tools.supervision import ServiceMesh, add_mesh_arguments, mesh_options
@@ -72,6 +78,8 @@ def run(args: argparse.Namespace) -> int:
             files = "markers.<robot>.jsonl, mission.rrd, mission.<robot>.mcap" if fleet else \
                 "markers.jsonl, mission.rrd, mission.mcap"
             print(f"\nwrote {path}; logs, {files if options.record else files.split(',')[0]} in {options.run_dir}")
+            if (error := incomplete_mission(summary, path)) is not None:
+                raise RuntimeError(error)
             status = 0
     except Interrupted:
         status = 130

@@ -8,7 +8,13 @@ import argparse
 import sys
 from pathlib import Path
 
-from services.tools.boxes_mission import BoxesMission, add_mission_arguments, check_mission_arguments, print_report
+from services.tools.boxes_mission import (
+    BoxesMission,
+    add_mission_arguments,
+    check_mission_arguments,
+    incomplete_mission,
+    print_report,
+)
 from services.tools.fleet_mission import FleetMission, print_fleet_report
 from shared.contract.keys import Keys, robot_names
 from shared.contract.summary import write_summary
@@ -42,6 +48,9 @@ def run(args: argparse.Namespace) -> int:
             return 1
     if summary is None:
         return 130
-    write_summary(summary, args.run_dir)
+    path = write_summary(summary, args.run_dir)
     (print_fleet_report if len(fleet) > 1 else print_report)(summary)
+    if (error := incomplete_mission(summary, path)) is not None:
+        print(f"wheelmesh mission: error: {error}", file=sys.stderr)
+        return 1
     return 0

@@ -57,6 +57,15 @@ class MissionSummary(msgspec.Struct, omit_defaults=True):
     params: str | None = None  # the believed parameters, when the tool that ran it knows them
     robot: str | None = None  # its robot's name
     start_leg: int = 0  # the lap's leg it drove first (0: from the origin, as the seed; a fleet's robots differ)
+    markers_missing: list[str] = msgspec.field(default_factory=list)  # drives the marker recorder never recorded
+
+
+def missing_markers(summary: MissionSummary | FleetSummary) -> list[str]:
+    """The drives of a mission with no marker, robot-qualified in a fleet: a mission with any
+    is not whole (its summary keeps what there is) and ends in an error naming them."""
+    if isinstance(summary, MissionSummary):
+        return list(summary.markers_missing)
+    return [f"{name}: {label}" for name, robot in summary.robots.items() for label in robot.markers_missing]
 
 
 class FleetSummary(msgspec.Struct):
