@@ -8,8 +8,10 @@ import json
 import math
 import os
 import random
+import re
 import subprocess
 import sys
+import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -133,6 +135,58 @@ def test_a_seed_style_ros2_controller_drives_a_lap_with_a_marker_after_each_driv
     print(f"a seed-style ROS 2 controller's lap: the robot ended {distance:.3f} m from its start "
           f"(the seed's Gazebo lap: 0.53 m); markers at {[round(m.truth.x, 2) for m in markers]}")
     assert distance < 0.6
+
+
+def lockstep_seed_legs(tmp_path: Path, *, factor: str, legs: int, burn: bool) -> tuple[list[Marker], str, float]:
+    """The seed-style controller's first `legs` legs against a lockstep sim at `factor`
+    (0: as fast as it can) and `wheelmesh ros2 --lockstep`, beside a CPU burner on every
+    core if `burn`: its markers, the bridge's log and the node's wall time."""
+    mesh = LocalMesh(tmp_path)
+    burners: list[subprocess.Popen] = []
+    try:
+        mesh.start("sim", "--lockstep", "--realtime-factor", factor, hub=True)
+        mesh.start("odometry")
+        mesh.start("markers", "--file", str(tmp_path / "markers.jsonl"))
+        mesh.start("ros2", "--lockstep")
+        mesh.wait_until_answering("sim", "odometry", "markers", "ros2")
+        if burn:
+            burners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(os.cpu_count() or 2)]
+        started = time.monotonic()
+        run = ros_node("seed_controller.py", str(legs), timeout=400)
+        wall = time.monotonic() - started
+        assert run.returncode == 0, (run.stdout + run.stderr)[-3000:]
+        markers = wait_for(lambda: (m := mesh.bus.request(mesh.keys.markers, None, MarkerList).markers)
+                           and len(m) >= legs and m, timeout=30, what="a marker after each drive")
+    finally:
+        for burner in burners:
+            burner.kill()
+            burner.wait()
+        mesh.close()
+    return markers, (tmp_path / "ros2.log").read_text(), wall
+
+
+def late_answers(log: str) -> int:
+    """The answers the bridge counted late (its last lockstep line, at its stop)."""
+    found = re.findall(r"(\d+) late", log)
+    assert found, log[-2000:]
+    return int(found[-1])
+
+
+def test_a_seed_style_ros2_controller_in_lockstep_gives_the_same_marks_at_x5_and_unpaced_beside_a_cpu_burner(
+        tmp_path: Path, ros_env):
+    """Time waits for the ROS node and each tick for its answers (`ros2 --lockstep`): the
+    timer-driven node's marks do not depend on the pace or the load, to the bit when every
+    answer came within its tick's window (the bridge says how many did not)."""
+    paced, paced_log, paced_wall = lockstep_seed_legs(tmp_path / "x5", factor="5", legs=1, burn=False)
+    loaded, loaded_log, loaded_wall = lockstep_seed_legs(tmp_path / "burn", factor="0", legs=1, burn=True)
+    late = late_answers(paced_log), late_answers(loaded_log)
+    apart = [math.hypot(a.truth.x - b.truth.x, a.truth.y - b.truth.y) for a, b in zip(paced, loaded, strict=True)]
+    print(f"the seed-style node's first leg in lockstep: x5 {paced_wall:.1f} s, unpaced beside a CPU burner "
+          f"{loaded_wall:.1f} s of wall time; its marks {max(apart) * 1e3:.2f} mm apart at most; late answers {late}")
+    assert [m.stamp_ns for m in paced] == [m.stamp_ns for m in loaded] or late != (0, 0)
+    assert max(apart) < 0.01, apart
+    if late == (0, 0):
+        assert [(m.stamp_ns, m.truth, m.odom) for m in paced] == [(m.stamp_ns, m.truth, m.odom) for m in loaded]
 
 
 def test_cmd_vel_drives_1_m_and_the_robot_stops_after_the_timeout(mesh: LocalMesh, ros_env):

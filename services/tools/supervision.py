@@ -466,7 +466,9 @@ class ServiceMesh:
                                                     file("mission_rosbag2", "")])
             if o.ros2:
                 namespace = [f"--ros-namespace=/{keys.robot}"] if fleet else []
-                commands[f"ros2{tag}"] = (keys, ["ros2", *connect, *namespace])
+                # ROS drives when no wheelmesh controller runs: in lockstep, then, so does the bridge.
+                ros_lockstep = ["--lockstep"] if o.lockstep and "controller" in o.without else []
+                commands[f"ros2{tag}"] = (keys, ["ros2", *connect, *namespace, *ros_lockstep])
         if o.record:
             viewer = [] if o.viewer is None else ["--connect-viewer", viewer_url(o.viewer)]
             commands["recorder"] = (self.keys, ["recorder", *connect, *robots, "--save", str(o.run_dir / "mission.rrd"),

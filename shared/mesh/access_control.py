@@ -18,8 +18,8 @@ from shared.contract.keys import ROOT
 
 ROLES = ("sim", "odometry", "controller", "markers", "recorder", "record", "replay", "mission", "calibrate", "viewer",
          "router", "ros2", "estimator")
-PARTICIPANTS = ("controller", "calibrate", "mission")  # may join the lockstep, each under its own name (the
-# mission only to hold it while it sets a run up)
+PARTICIPANTS = ("controller", "calibrate", "mission", "ros2")  # may join the lockstep, each under its own name
+# (the mission only to hold it while it sets a run up; the ROS 2 bridge with `--lockstep`)
 
 # Per role, key suffixes under wheelmesh/<robot>/: what it may put, and what it may answer
 # (declare a queryable on, reply on).
@@ -30,7 +30,7 @@ PUBLISH: dict[str, tuple[str, ...]] = {
     "calibrate": ("cmd/wheels", "@lockstep/horizon/calibrate"),
     "markers": ("markers/added",),
     "mission": ("@lockstep/horizon/mission",),  # only to say it holds time on purpose (Horizon.paused)
-    "ros2": ("cmd/wheels",),  # the ROS 2 bridge: what ROS nodes command
+    "ros2": ("cmd/wheels", "@lockstep/horizon/ros2"),  # the ROS 2 bridge: what ROS nodes command
     "estimator": ("estimate/*/batch",),  # an estimator of your own, beside the odometry
     # A replay publishes recorded streams again: as trusted as the sim (the rules do not
     # tell robots apart, so it could replay onto a live robot's keys).

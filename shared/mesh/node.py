@@ -184,12 +184,17 @@ class Node:
         self.reads.start()
         try:
             while not self.stop.is_set():
-                self.handle_next(self.POLL_S)
+                self.handle_next(self.next_wait_s())
                 self.after_event()
         except Interrupted as exc:
             self.log.info("%s", exc)
         self.on_stop()
         self.reads.join()  # a reply under way ends before the session closes under it
+
+    def next_wait_s(self) -> float:
+        """Wall seconds the loop waits for an event before `after_event()` runs anyway: a
+        node with work due sooner (a timed window) says so."""
+        return self.POLL_S
 
     def after_event(self) -> None:
         """Work that follows events (a pending tick, deferred replies); none by default."""

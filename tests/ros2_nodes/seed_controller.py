@@ -2,7 +2,8 @@
 a Float64 per wheel and action, a 0.1 s timer that drains a queue of timed actions, a
 timer per action that ends it with 0.0, `/mark_position` after each drive, sim time.
 It drives one lap of the boxes course (turn left, then 3.75 m, 2.9 m, 3.75 m, 2.9 m) by
-the seed's inverse kinematics with the nominal geometry, then exits. Plain rclpy: no
+the seed's inverse kinematics with the nominal geometry, then exits (`seed_controller.py N`:
+the lap's first N legs). Plain rclpy: no
 wheelmesh import."""
 
 import math
@@ -21,7 +22,7 @@ DRIVE, ROTATE = 3.0, 0.5  # rad/s, the seed's wheel speeds
 
 
 class SeedController(Node):
-    def __init__(self):
+    def __init__(self, legs=4):
         super().__init__("seed_controller", parameter_overrides=[Parameter("use_sim_time", value=True)])
         self.left_pub = self.create_publisher(Float64, "left_wheel_cmd_vel", 10)
         self.right_pub = self.create_publisher(Float64, "right_wheel_cmd_vel", 10)
@@ -30,7 +31,7 @@ class SeedController(Node):
         self.current_action = None
         self.action_timer = None
         self.pending_marks = []
-        for leg in (3.75, 2.9, 3.75, 2.9):
+        for leg in (3.75, 2.9, 3.75, 2.9)[:legs]:
             self.rotate(math.pi / 2 * (SEPARATION / 2) / (RADIUS * ROTATE), clockwise=False)
             self.move_forward(leg / (RADIUS * DRIVE), DRIVE)
         self.process_timer = self.create_timer(0.1, self.process_queue)
@@ -69,7 +70,7 @@ class SeedController(Node):
 
 def main():
     rclpy.init()
-    node = SeedController()
+    node = SeedController(legs=int(sys.argv[1]) if len(sys.argv) > 1 else 4)  # the lap's first legs only
     while not node.mark_position_client.wait_for_service(timeout_sec=1.0) or \
             node.left_pub.get_subscription_count() == 0:
         node.get_logger().info("waiting for the bridge")

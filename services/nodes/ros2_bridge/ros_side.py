@@ -12,12 +12,13 @@ import contextlib
 import logging
 import queue
 import threading
+import time
 from collections.abc import Callable
 
 import rclpy
 from geometry_msgs.msg import TransformStamped, Twist
 from nav_msgs.msg import Odometry
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
@@ -82,11 +83,15 @@ class RosSide:
         self.types = {topic.name: message_type for topic, (message_type, _qos) in types.items()}
         self.publishers = {topic.name: self.node.create_publisher(message_type, topic.name, qos)
                            for topic, (message_type, qos) in types.items()}
+        # The commands in a reentrant group: their callbacks only queue, and in one mutually
+        # exclusive group the executor left the right wheel's message waiting behind the
+        # left's (up to 31 ms, measured: a lockstep tick's answer came late).
+        commands = ReentrantCallbackGroup()
         for side, topic in enumerate((ros.LEFT_WHEEL, ros.RIGHT_WHEEL)):
             self.node.create_subscription(Float64, topic.name, lambda msg, side=side: inbox.put(
-                WheelRate(side, msg.data)), reliable)
+                WheelRate(side, msg.data, time.monotonic())), reliable, callback_group=commands)
         self.node.create_subscription(Twist, ros.CMD_VEL.name, lambda msg: inbox.put(
-            BodyTwist(msg.linear.x, msg.angular.z)), reliable)
+            BodyTwist(msg.linear.x, msg.angular.z, time.monotonic())), reliable, callback_group=commands)
 
         def mark(_request, response):
             try:
@@ -103,6 +108,13 @@ class RosSide:
         self.thread.start()
         log.info("ROS 2 node /%s%s up (rmw %s): publishing %s", NODE_NAME, f" in {namespace}" if namespace else "",
                  rclpy.get_rmw_implementation_identifier(), ", ".join(self.publishers))
+
+    def driver_present(self) -> bool:
+        """A ROS node drives: it publishes on a command topic and its /clock subscription
+        is matched to ours (its first /clock will reach it)."""
+        commands = sum(self.node.count_publishers(topic.name) for topic in (ros.LEFT_WHEEL, ros.RIGHT_WHEEL,
+                                                                           ros.CMD_VEL))
+        return commands > 0 and self.publishers[ros.CLOCK.name].get_subscription_count() > 0
 
     def _spin(self) -> None:
         with contextlib.suppress(ExternalShutdownException):  # the context shut down under it: done
