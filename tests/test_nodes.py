@@ -697,6 +697,55 @@ def test_the_bridge_holds_wheel_rates_stops_a_twist_after_its_timeout_and_stream
     assert [f["pose"]["pose"]["position"]["x"] for f in side.published["/odom"]] == [0.5, 0.5]
 
 
+def test_the_bridge_in_lockstep_holds_time_for_a_ros_driver_then_each_tick_for_its_answers(bus, monkeypatch):
+    """`ros2 --lockstep`: a pause until a ROS node drives; then each tick is promised once
+    its window has passed, with the rates that came in it from that tick's stamp (not on
+    cmd/wheels); a rate that came between windows is counted late and takes effect from
+    the next tick."""
+    import time
+
+    from services.nodes.ros2_bridge import service
+    from services.nodes.ros2_bridge.answer_window import AnswerWindow
+
+    monkeypatch.setattr(service, "START_AFTER_S", 0.0)
+    bridge = Ros2Bridge(bus, KEYS, threading.Event(), window=AnswerWindow(quiet_s=0.01, more_s=0.01, bound_s=1.0))
+    side = RecordingSide()
+    driving = []
+    side.driver_present = lambda: bool(driving)
+    bridge.attach(side)
+    horizons = KEYS.lockstep_horizon("ros2")
+
+    def tick_passes(tick: int) -> Horizon:
+        bus.put(KEYS.lockstep_state, state([tick]))
+        bridge.handle_pending()
+        while bridge.window.stamp_ns is not None:  # its window passes
+            time.sleep(bridge.next_wait_s())
+            bridge.after_event()
+        return bus.last(horizons)
+
+    bus.put(KEYS.lockstep_state, state([0]))
+    bridge.handle_pending()
+    bridge.after_event()
+    assert bus.last(horizons) == Horizon(until_ns=stamp(0), paused=True)  # no ROS node drives: time stays
+    driving.append(True)
+    bridge.after_event()  # one drives: the tick's /clock again, for its first
+    assert len(side.published["/clock"]) == 2
+    for side_index in (0, 1):
+        bridge.inbox.put(WheelRate(side_index, 3.0, time.monotonic()))
+    bridge.handle_pending()
+    time.sleep(0.02)
+    bridge.after_event()
+    assert bus.last(horizons) == Horizon(until_ns=stamp(1), commands=[CommandSegment(start_ns=stamp(0), left=3.0,
+                                                                                     right=3.0)], wake_ns=stamp(1))
+    bridge.inbox.put(WheelRate(0, 1.0, time.monotonic()))  # between two windows: late
+    bridge.handle_pending()
+    assert bus.malformed == {"ros2 (late answers)": 1}
+    assert bridge.window.quiet_s > 0.02  # twice how late it came, at least
+    assert tick_passes(1).commands == [CommandSegment(start_ns=stamp(1), left=1.0, right=3.0)]
+    assert tick_passes(2).until_ns == stamp(3)  # a tick without answers goes on after its window
+    assert KEYS.cmd_wheels not in bus.published  # the promises carry the rates
+
+
 def test_the_bridge_describes_the_robot_once_per_sim_run_as_the_urdf_places_its_links(bus):
     """/robot_description (the URDF, nominal geometry) and /tf_static (base_link to each
     other link at its joint's origin) once the sim tells its geometry, again for a new run."""

@@ -284,13 +284,15 @@ class Ros2Bridge(Node):
         """Something came from ROS at `at`: in lockstep, the held tick waits for more, or it came late."""
         if self.window is None or not self.ros_driving:
             return
-        if not self.window.answer(at) and not self.late_said:
+        if self.window.answer(at):
+            return
+        self.bus.count_malformed("ros2 (late answers)", f"{what} after its tick's window")  # each, in ros2/stats
+        if not self.late_said:  # the line once; the count and the stop line say the rest
             self.late_said = True
             self.log.warning("%s came after its tick's answer window: it takes effect from the next tick, and "
                              "this run may differ from another; the windows wait %.1f ms for a first answer from "
                              "now on (--answer-quiet-ms; late answers are counted in ros2/stats)", what,
                              self.window.quiet_s * 1e3)
-            self.bus.count_malformed("ros2 (late answers)", f"{what} after its tick's window")
 
     def next_wait_s(self) -> float:
         wait = None if self.window is None else self.window.wait_s(time.monotonic())
