@@ -280,3 +280,28 @@ def test_a_participant_that_stops_answering_is_dropped_from_the_barrier_not_fata
     assert drive_labels(markers) == DRIVES
     reference = uninterrupted["closed-loop"]["closure"]
     assert abs(summary["closure"]["true_distance_from_start_m"] - reference["true_distance_from_start_m"]) < 0.01
+
+
+def test_a_participant_that_joins_an_emptied_barrier_again_gets_the_whole_lockstep_timeout(mesh: LocalMesh):
+    """A controller back after a 40 s cut was dropped 5 ms after it joined (a CI run): the
+    sim had emptied its barrier and counted the old wait for it. Now a participant that
+    joins again has the whole `--lockstep-timeout` from then."""
+    from shared.contract.messages import Horizon, SimInfo
+    from shared.core.timebase import Timebase
+
+    mesh.start_sim("--lockstep-timeout", "2")
+    info = mesh.bus.request_when_answering(mesh.keys.sim_info, None, SimInfo, timeout=30)
+    sim_log = mesh.tmp_path / "sim.log"
+    horizon = mesh.bus.publisher(mesh.keys.lockstep_horizon("controller"), must_arrive=True)
+    token = mesh.bus.declare_token(mesh.keys.lockstep_participant("controller"))
+    wait_for(lambda: "participant joined: controller" in sim_log.read_text(), timeout=10, what="the join")
+    horizon.put(Horizon(until_ns=Timebase(info.physics_hz, info.control_hz).tick_stamp_ns(1)))  # then silence
+    time.sleep(0.5)
+    mesh.bus.undeclare(token)  # it goes (its link cut): the barrier is empty
+    wait_for(lambda: "participant left: controller" in sim_log.read_text(), timeout=10, what="the leave")
+    time.sleep(3.0)  # longer than the timeout
+    mesh.bus.declare_token(mesh.keys.lockstep_participant("controller"))
+    wait_for(lambda: sim_log.read_text().count("participant joined: controller") == 2, timeout=10, what="the rejoin")
+    joined = time.monotonic()
+    wait_for(lambda: "did not answer" in sim_log.read_text(), timeout=15, what="the drop after its own bound")
+    assert time.monotonic() - joined > 1.5, sim_log.read_text()[-1500:]

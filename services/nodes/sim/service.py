@@ -358,7 +358,10 @@ class Simulator(Node):
         waited_for: list[str] = []
         while not self.stop.is_set():
             if self.barrier.empty:
-                # Nobody to wait for: hold time still until a participant joins.
+                # Nobody to wait for: hold time still until a participant joins. One that
+                # joins (again) gets the whole bound from then: a controller back after a
+                # 40 s cut was dropped 5 ms after it joined, its old wait counted.
+                waited_for = []
                 if not announced_empty:
                     self.log.info("lockstep: waiting for participants at tick %d", self.tick)
                     announced_empty = True
