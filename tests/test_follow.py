@@ -10,6 +10,7 @@ from test_nodes import odometry, stamp, state
 
 from services.nodes.recorder.follow import StreamFollower
 from shared.contract.keys import Keys
+from shared.mesh.session import Interrupted
 
 from fakes import FakeBus
 
@@ -58,3 +59,22 @@ def test_a_path_for_the_picture_keeps_bounded_memory_evenly_spread_whatever_the_
     assert 500 <= len(kept) <= 1001 and kept[0] == 0.0 and kept[-1] == 5_183_999.0
     steps = {b - a for a, b in zip(kept[:-2], kept[1:-1], strict=True)}
     assert steps == {float(path.stride)}  # evenly spread, the newest point apart
+
+
+def test_a_stop_while_a_history_is_asked_loses_no_row_that_came():
+    """The stop interrupts a fetch (the recorder's last handling of its inbox asks the
+    histories too): the follower gives up the fetch, and the rows it was given are handed on,
+    the gap's as a hole. Raised on, the interruption ended a recorder's stop before its last
+    flush, and a restarted recorder's segment held none of the rows it had caught up on."""
+    def stopping(_request):
+        raise Interrupted("stopped while waiting for a reply")
+
+    bus = FakeBus()
+    bus.responders[KEYS.sim_history] = bus.responders[KEYS.odom_history] = stopping
+    follow, states, odometries = follower(bus)
+    follow.on_odometry(odometry([3, 4]))  # the first: what came before it is asked for
+    assert odometries == [[stamp(3), stamp(4)]]
+    follow.on_state(state([5, 6]))  # the first: a gap from the start
+    assert follow.gap is not None
+    follow.finish()
+    assert states == [[5, 6]] and follow.gap is None

@@ -18,6 +18,7 @@ from shared.contract.keys import Keys
 from shared.contract.messages import OdometryBatch, StateBatch, rows_after
 from shared.mesh.batch_history import fetch_history
 from shared.mesh.bus import Bus, RequestError
+from shared.mesh.session import Interrupted
 from shared.mesh.sim_epoch import EpochCheck
 
 GAP_RETRY_S = 1.0  # wall s between attempts to fetch missed rows (our link may still be coming back)
@@ -96,7 +97,7 @@ class StreamFollower:
             try:
                 for earlier in fetch_history(self.bus, self.keys.odom_history, OdometryBatch, -1, batch.stamp_ns[0]):
                     self._hand_on_odometry(earlier)
-            except RequestError as exc:
+            except (RequestError, Interrupted) as exc:  # Interrupted: stopping, and this batch is still ours
                 self.log.warning("no odometry history before sim time %.3f s: %s", batch.stamp_ns[0] * 1e-9, exc)
         self._hand_on_odometry(batch)
 
@@ -106,6 +107,11 @@ class StreamFollower:
             states = fetch_history(self.bus, self.keys.sim_history, StateBatch, gap.after_state_ns, gap.before_ns)
             odometry = [] if gap.after_tick is None else fetch_history(self.bus, self.keys.odom_history, OdometryBatch,
                                                           gap.after_odom_ns)
+        except Interrupted:
+            # Stopping (perhaps in the recorder's last handling of its inbox): `finish()`
+            # records what waited after a hole. Raised on, it would end the recorder's stop
+            # before its last flush, and every row still buffered would be lost.
+            return
         except RequestError as exc:
             if time.monotonic() - gap.since < GAP_GIVE_UP_S:
                 self.log.info("rows missed before sim time %.3f s not fetched yet (%s): trying again",
