@@ -7,10 +7,12 @@ from __future__ import annotations
 import contextlib
 import math
 import threading
+import time
 
 import msgspec
 import pytest
 
+from services.nodes import markers as markers_node
 from services.nodes.controller import OPEN_LOOP_LOOKAHEAD_TICKS, ControllerService
 from services.nodes.markers import MarkerService
 from services.nodes.odometry import OdometryService
@@ -361,6 +363,34 @@ def test_a_pending_mark_is_recorded_when_the_service_stops(bus, tmp_path):
     node.on_stop()
     marker = pending.answer(Marker)
     assert (marker.odom.x, marker.truth) == (0.5, None)  # the nearest earlier pose; no truth at all
+
+
+def test_a_mark_now_before_any_pose_waits_for_the_first_then_one_line_after_its_wait(bus, tmp_path, monkeypatch):
+    """A markers service just (re)started answers before its subscriptions have brought the
+    streams' cached poses: a mark "now" then waits for the first pose instead of failing
+    (a mission's first mark after the markers restarted did), and is refused with one line
+    only when none comes."""
+    node = MarkerService(bus, KEYS, threading.Event(), tmp_path / "markers.jsonl", [])
+    early = bus.query(KEYS.markers_mark, MarkRequest(label="early"))
+    node.handle_pending()
+    node.after_event()
+    assert not early.dropped  # waiting, not refused
+    bus.put(KEYS.odom_batch, odometry([7], x=0.7))
+    bus.put(KEYS.state, state([7], poses=[(0.75, 0.0, 0.0)]))
+    node.handle_pending()
+    node.after_event()
+    marker = early.answer(Marker)
+    assert (marker.stamp_ns, marker.odom.x, marker.truth.x) == (stamp(7), 0.7, 0.75)
+
+    lonely = MarkerService(FakeBus(), KEYS, threading.Event(), tmp_path / "other.jsonl", [])
+    refused = lonely.bus.query(KEYS.markers_mark, MarkRequest(label="nobody"))
+    lonely.handle_pending()
+    clock = time.monotonic() + markers_node.FIRST_POSE_WAIT_S + 0.1
+    monkeypatch.setattr(markers_node.time, "monotonic", lambda: clock)
+    lonely.after_event()
+    assert refused.error == (f"no pose received within {markers_node.FIRST_POSE_WAIT_S:g} s: "
+                               "is the simulator or the odometry running?")
+    assert lonely.pending == []
 
 
 # -- simulator ---------------------------------------------------------------------------

@@ -43,6 +43,9 @@ POSE_DEPTH = 20_000  # poses kept per stream: 333 s of sim time at 60 Hz (a rest
 MAX_LABEL_CHARS = 200
 FETCH_RETRY_S = 0.5  # wall s between looks into the publishers' histories for a missing pose
 FETCH_TIMEOUT_S = 1.0
+# wall s a mark "now" waits for a first pose: a markers service just (re)started answers
+# before its subscriptions have brought the streams' cached poses
+FIRST_POSE_WAIT_S = 2.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -113,7 +116,10 @@ class MarkerService(Node):
 
     def on_stop(self) -> None:
         for mark in self.pending:
-            self._record(mark)
+            if mark.stamp_ns is None:
+                mark.event.reply_error("the markers service stopped before a first pose came")
+            else:
+                self._record(mark)
         self.file.close()
 
     def _on_mark(self, event: QueryEvent) -> None:
@@ -125,24 +131,45 @@ class MarkerService(Node):
         if len(request.label) > MAX_LABEL_CHARS:
             event.reply_error(f"label of {len(request.label)} characters; at most {MAX_LABEL_CHARS}")
             return
-        stamp = request.stamp_ns
-        if stamp is None:
-            known = [s for s in (self.odom.latest_stamp, self.truth.latest_stamp) if s is not None]
-            if not known:
-                event.reply_error("no pose received yet: is the simulator or the odometry running?")
-                return
-            stamp = max(known)
-        recorded = self._recorded(stamp, request.label)
+        now = time.monotonic()
+        if request.stamp_ns is None and self._newest_stamp() is None:
+            self.pending.append(_PendingMark(event, request.label, None, now + FIRST_POSE_WAIT_S))
+            return
+        mark = _PendingMark(event, request.label, request.stamp_ns, now + MARK_POSES_WAIT_S)
+        if request.stamp_ns is None:
+            mark.stamp_ns = self._newest_stamp()
+        recorded = self._recorded(mark.stamp_ns, request.label)
         if recorded is not None:
             event.reply(recorded)
             return
-        self.pending.append(_PendingMark(event, request.label, stamp, time.monotonic() + MARK_POSES_WAIT_S))
+        self.pending.append(mark)
+
+    def _newest_stamp(self) -> int | None:
+        """The newest stamp of either stream, None before the first pose."""
+        known = [s for s in (self.odom.latest_stamp, self.truth.latest_stamp) if s is not None]
+        return max(known) if known else None
+
+    def _stamp_now(self, mark: _PendingMark, now: float) -> bool:
+        """A mark "now" that waits for the first pose: stamped once one is in (True), or
+        refused when its wait is over."""
+        newest = self._newest_stamp()
+        if newest is not None:
+            mark.stamp_ns, mark.deadline = newest, now + MARK_POSES_WAIT_S
+            return True
+        if now > mark.deadline:
+            mark.event.reply_error(f"no pose received within {FIRST_POSE_WAIT_S:g} s: "
+                                   "is the simulator or the odometry running?")
+        return False
 
     def _complete_pending(self) -> None:
         """Record each mark once both poses of its stamp are in, or its wait is over."""
         still = []
         now = time.monotonic()
         for mark in self.pending:
+            if mark.stamp_ns is None and not self._stamp_now(mark, now):
+                if now <= mark.deadline:
+                    still.append(mark)
+                continue
             if now >= mark.next_fetch:
                 self._fetch_missing(mark)
                 mark.next_fetch = now + FETCH_RETRY_S
@@ -216,6 +243,6 @@ class _PendingMark:
 
     event: QueryEvent
     label: str
-    stamp_ns: int
+    stamp_ns: int | None  # None: "now", until the first pose is in
     deadline: float  # wall clock (time.monotonic())
     next_fetch: float = 0.0  # wall clock: when to look for missing poses in the histories
