@@ -1,4 +1,5 @@
-"""The Rerun recorder's stream follower (services/nodes/recorder/follow.py) on a fake bus:
+"""The Rerun recorder on a fake bus: what it subscribes to, and its stream follower
+(services/nodes/recorder/follow.py):
 rows that wait behind a gap still being fetched are not lost when the recorder stops; and the
 path it keeps for the picture, in bounded memory."""
 
@@ -78,3 +79,23 @@ def test_a_stop_while_a_history_is_asked_loses_no_row_that_came():
     assert follow.gap is not None
     follow.finish()
     assert states == [[5, 6]] and follow.gap is None
+
+
+def test_the_recorder_receives_what_it_records_and_not_the_per_tick_keys(tmp_path):
+    """The sim's and the odometry's per-tick keys repeat a batch's newest row: the recorder
+    does not subscribe to them (each delivery costs it CPU for nothing), and still gets the
+    batches and an estimator of your own's."""
+    import threading
+
+    from services.nodes.recorder.service import Recorder
+    from shared.contract.messages import Clock
+
+    bus = FakeBus()
+    recorder = Recorder(bus, KEYS, threading.Event(), tmp_path / "mission.rrd")
+    bus.put(KEYS.clock, Clock(stamp_ns=stamp(1), tick=1))
+    bus.put(KEYS.state, state([0, 1]))
+    bus.put(KEYS.odom_batch, odometry([0, 1]))
+    bus.put(KEYS.estimate_batch("euler"), odometry([0, 1]))
+    recorder.handle_pending()
+    assert sorted(bus.counts()[0]) == sorted([KEYS.state, KEYS.odom_batch, KEYS.estimate_batch("euler")])
+    recorder.on_stop()

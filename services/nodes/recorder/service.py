@@ -1,5 +1,7 @@
-"""`wheelmesh recorder`: everything under `wheelmesh/<robot>/` (with `--robots a,b,c`:
-under every robot's prefix) into one Rerun recording.
+"""`wheelmesh recorder`: one robot's streams (with `--robots a,b,c`: every robot's) into one
+Rerun recording: the sim's `state` batches, the odometry's `odom/batch` and transform, the
+controller's status, the markers and the batches of any estimator of your own
+(`estimate/<name>/batch`).
 
 Open the result with `rerun runs/<timestamp>/mission.rrd`: a top-down view of the course
 with the true (green) and estimated (orange) robots and trajectories, the markers and
@@ -135,7 +137,7 @@ class Recorder(Node):
         def route(track: RobotTrack, message_type: type[Message], handler: Callable[[Any], None]):
             return track, msgspec.msgpack.Decoder(message_type), handler
 
-        # The batches carry every tick; the per-tick keys (their newest rows) are counted only.
+        # The batches carry every tick (the per-tick keys their newest rows: not followed).
         self.routes = {}
         for track in self.tracks:
             k = track.keys
@@ -147,8 +149,12 @@ class Recorder(Node):
                 k.marker_added: route(track, Marker, lambda m, track=track: self._on_marker(track, m)),
             }
         self.on(RawSample, self._on_sample)
-        for k in fleet:
-            bus.subscribe_raw(k.everything, self.inbox)
+        # The keys it records, not everything under the prefix: the sim's and the
+        # odometry's per-tick keys (`clock`, `joint_states`, `ground_truth`, `odom`) repeat
+        # a batch's newest row, and each delivery of one costs this process 105-160 us of
+        # CPU for nothing (docs/results.md, "Deliveries per tick").
+        for key in [*self.routes, *(k.estimate_batch("*") for k in fleet)]:
+            bus.subscribe_raw(key, self.inbox)
         self.serve_stats()
         if not self.file_stopped:
             self.log.info("recording %s into %s", ", ".join(k.everything for k in fleet), self.segment)
