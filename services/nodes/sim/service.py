@@ -77,7 +77,7 @@ COMMAND_STAMP_WINDOW_NS = 10_000_000_000  # a cmd/wheels stamp must be within 10
 # (1 + this) x the factor of sim time.
 PACE_SLACK_S = 0.05
 REPEAT_TICK_AFTER_S = 1.0  # wall s a lockstep tick waits before it is published again
-DEFAULT_BATCH_TICKS = 30  # see the README's Performance section for the measurement
+DEFAULT_BATCH_TICKS = 60  # a second of sim time: docs/results.md, "What was measured to choose the defaults"
 log = logging.getLogger("wheelmesh.sim")
 RESETS_REMEMBERED = 256  # request ids of applied resets kept to answer a retry (a fleet of 16 asks 16 a mission)
 MAX_EARLY_PROMISES = 64  # promises kept for participants whose token has not come (a flood of names is cut here)
