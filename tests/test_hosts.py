@@ -265,15 +265,19 @@ client.save_screenshot(sys.argv[2])
 def test_the_live_run_opens_in_a_viewer_on_another_host(hosts: EmulatedHosts, tmp_path: Path, link_reset: None):
     """The recorder on c serves the recording as it is written (`--serve`); a Rerun viewer on
     b connects to it across the network (`rerun --connect rerun+http://<c>:9876/proxy`) and
-    shows the truth and the estimate along the whole course. Then the recording, served
-    from c, opens in Rerun's web viewer in a headless Chromium on b."""
+    shows the truth and the estimate along the whole course; so does Rerun's web viewer,
+    served on b (`rerun --serve-web <c's URL>`), in a headless Chromium on b whose page
+    connects to the recorder on c itself."""
     hosts.set_link(delay_ms=2)
     png = tmp_path / "from-b.png"
+    web = tmp_path / "from-b-web.png"
+    in_a_browser: list[bool] = []
 
     def look_from_b(emulated: EmulatedHosts) -> None:
+        recording = f"rerun+http://{emulated.address('c')}:9876/proxy"
         viewer = emulated.run("b", [sys.executable, "-m", "rerun", "--headless", "--port", str(VIEWER_PORT),
-                                    "--window-size", "x".join(map(str, WINDOW)), "--connect",
-                                    f"rerun+http://{emulated.address('c')}:9876/proxy"], tmp_path / "viewer.log")
+                                    "--window-size", "x".join(map(str, WINDOW)), "--connect", recording],
+                              tmp_path / "viewer.log")
         try:
             shot = subprocess.run(["ip", "netns", "exec", emulated.namespace("b"), sys.executable, "-c", SCREENSHOT,
                                    f"rerun+http://127.0.0.1:{VIEWER_PORT}/proxy", str(png), "5"],
@@ -282,19 +286,19 @@ def test_the_live_run_opens_in_a_viewer_on_another_host(hosts: EmulatedHosts, tm
         finally:
             os.killpg(viewer.pid, signal.SIGTERM)
             viewer.wait(timeout=20)
+        if chromium_binary() is not None:  # `.ci/run` installs it
+            in_a_browser.append(open_in_a_browser_on_b(emulated, recording, web, tmp_path))
 
     lap = lap_across_hosts(hosts, tmp_path / "watched", mode="open-loop", recorder_args=("--serve",),
                            after=look_from_b)
     assert_whole(lap)
     check_course_view(png)
-    if chromium_binary() is not None:  # `.ci/run` installs it
-        web = tmp_path / "from-b-web.png"
-        assert open_in_a_browser_on_b(hosts, lap.outputs["rrd"], web, tmp_path), "the web viewer never showed it"
+    if in_a_browser:
+        assert in_a_browser == [True], "the web viewer never showed the course"
         check_course_view(web)
 
 
 WEB_VIEWER_PORT = 9090
-RECORDING_PORT = 9878
 
 
 def shows_the_course(png: Path) -> bool:
@@ -305,28 +309,21 @@ def shows_the_course(png: Path) -> bool:
     return True
 
 
-def open_in_a_browser_on_b(hosts: EmulatedHosts, rrd: Path, png: Path, logs: Path) -> bool:
-    """c serves `rrd` over gRPC (`rerun --serve-grpc`); b serves Rerun's web viewer
-    (`rerun --serve-web <c's URL>`) and opens it in a headless Chromium, whose page connects
-    to c. Pointed at the recorder's live stream instead, this browser gave no screenshot
-    within 180 s, twice (not found why; likely its WASM viewer, ingesting on the page's one
-    thread and drawing on SwiftShader, never finished a frame while the sim streamed on)."""
-    recording = f"rerun+http://{hosts.address('c')}:{RECORDING_PORT}/proxy"
-    served = hosts.run("c", [sys.executable, "-m", "rerun", "--serve-grpc", "--port", str(RECORDING_PORT), str(rrd)],
-                       logs / "grpc.log")
+def open_in_a_browser_on_b(hosts: EmulatedHosts, recording: str, png: Path, logs: Path) -> bool:
+    """b serves Rerun's web viewer for `recording` (`rerun --serve-web <URL>`) and opens it in
+    a headless Chromium, whose page connects to the recording's server itself."""
     pages = hosts.run("b", [sys.executable, "-m", "rerun", "--serve-web", "--web-viewer-port", str(WEB_VIEWER_PORT),
                             recording], logs / "web-viewer.log")
     page = None
     try:
-        time.sleep(3.0)  # both listening
+        time.sleep(3.0)  # listening
         # WebGL, on Chromium's SwiftShader (WebGPU there would take a software Vulkan).
         url = f"http://127.0.0.1:{WEB_VIEWER_PORT}/?url={quote(recording, safe='')}&renderer=webgl"
         page = HeadlessPage(url, WINDOW, netns=hosts.namespace("b"))
         # The page compiles the viewer's WASM first (10 to 30 s here), then streams.
-        return page.screenshot_when(png, shows_the_course, timeout=120)
+        return page.screenshot_when(png, shows_the_course, timeout=150)
     finally:
         if page is not None:
             page.close()
-        for process in (pages, served):
-            os.killpg(process.pid, signal.SIGTERM)
-            process.wait(timeout=20)
+        os.killpg(pages.pid, signal.SIGTERM)
+        pages.wait(timeout=20)

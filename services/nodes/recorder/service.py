@@ -157,7 +157,7 @@ class Recorder(Node):
             bus.subscribe_raw(key, self.inbox)
         self.serve_stats()
         if not self.file_stopped:
-            self.log.info("recording %s into %s", ", ".join(k.everything for k in fleet), self.segment)
+            self.log.info("recording %s into %s", ", ".join(k.robot for k in fleet), self.segment)
 
     # -- the loop ----------------------------------------------------------------------------
 
