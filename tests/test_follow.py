@@ -99,3 +99,25 @@ def test_the_recorder_receives_what_it_records_and_not_the_per_tick_keys(tmp_pat
     recorder.handle_pending()
     assert sorted(bus.counts()[0]) == sorted([KEYS.state, KEYS.odom_batch, KEYS.estimate_batch("euler")])
     recorder.on_stop()
+
+
+def test_a_gaps_state_rows_are_kept_while_the_odometry_does_not_answer_yet():
+    """After a cut, the sim's host answers before the odometry's: the gap's state rows go on
+    at once, the odometry's are asked again, and a stop meanwhile keeps the state rows (the
+    recording of a host cut for 5 s lost 5,958 ticks the sim had given it)."""
+    bus = FakeBus()
+    follow, states, odometries = follower(bus)
+    def sim_has(ticks):  # the sim's history: the rows after the request's stamp
+        return lambda request: state([t for t in ticks if stamp(t) > request.after_stamp_ns])
+
+    follow.on_state(state([0, 1]))  # the first batch: a gap from the start, which the sim answers
+    bus.responders[KEYS.sim_history] = sim_has([0, 1])
+    follow.fill_gap()
+    assert follow.gap is None and states == [[0, 1]]
+    bus.responders[KEYS.sim_history] = sim_has([0, 1, 2, 3, 4, 5, 6])
+    follow.on_state(state([5, 6]))  # ticks 2-4 missed: fetched at once
+    assert states == [[0, 1], [2, 3, 4]] and follow.gap is not None  # the odometry did not answer
+    assert bus.requests[KEYS.odom_history]
+    follow.finish()
+    assert states == [[0, 1], [2, 3, 4], [5, 6]] and follow.gap is None
+    assert bus.missed == {}  # nothing of the sim's missed

@@ -25,7 +25,7 @@ GAP_RETRY_S = 1.0  # wall s between attempts to fetch missed rows (our link may 
 GAP_GIVE_UP_S = 60.0
 
 
-@dataclass(frozen=True)
+@dataclass
 class _Gap:
     """Rows missed: state after `after_state_ns` (tick `after_tick`; None: the recorder's
     first batch, nothing recorded before) and before `before_ns`, odometry after
@@ -36,6 +36,8 @@ class _Gap:
     after_odom_ns: int
     before_ns: int
     since: float  # wall clock (time.monotonic()) it was noticed
+    states_done: bool = False  # its state rows are fetched and handed on (the odometry's may not be)
+    state_rows: int = 0
 
 
 class StreamFollower:
@@ -102,11 +104,16 @@ class StreamFollower:
         self._hand_on_odometry(batch)
 
     def fill_gap(self) -> None:
+        """The gap's state rows, then its odometry rows, from the publishers' histories;
+        a fetch that fails is tried again later (`next_gap_try`) for what is still missing.
+        The state rows go on as soon as they come: after a cut, the odometry's host can
+        answer seconds after the sim's does, and a stop meanwhile keeps them."""
         gap = self.gap
         try:
-            states = fetch_history(self.bus, self.keys.sim_history, StateBatch, gap.after_state_ns, gap.before_ns)
-            odometry = [] if gap.after_tick is None else fetch_history(self.bus, self.keys.odom_history, OdometryBatch,
-                                                          gap.after_odom_ns)
+            if not gap.states_done:
+                self._hand_on_gap_states(gap)
+            odometry = [] if gap.after_tick is None else fetch_history(self.bus, self.keys.odom_history,
+                                                                       OdometryBatch, gap.after_odom_ns)
         except Interrupted:
             # Stopping (perhaps in the recorder's last handling of its inbox): `finish()`
             # records what waited after a hole. Raised on, it would end the recorder's stop
@@ -119,26 +126,33 @@ class StreamFollower:
                 self.next_gap_try = time.monotonic() + GAP_RETRY_S
                 return
             self.log.warning("could not fetch the rows missed before sim time %.3f s: %s", gap.before_ns * 1e-9, exc)
-            states, odometry = [], []
+            odometry = []
+        for batch in odometry:
+            self._hand_on_odometry(batch)
+        self.log.info("caught up on %d state and %d odometry row(s) of %s before sim time %.3f s",
+                      gap.state_rows, sum(len(b.stamp_ns) for b in odometry), self.keys.sim_history,
+                      gap.before_ns * 1e-9)
+        self._hand_on_backlog(gap)
+
+    def _hand_on_gap_states(self, gap: _Gap) -> None:
+        """The gap's state rows that the sim still has, handed on (RequestError if it
+        does not answer)."""
+        states = fetch_history(self.bus, self.keys.sim_history, StateBatch, gap.after_state_ns, gap.before_ns)
         if states and gap.after_tick is not None and states[0].tick[0] > gap.after_tick + 1:
             # The oldest row the sim still has is later than the gap's start.
             self.bus.count_missed("state rows (beyond the sim's history)", states[0].tick[0] - gap.after_tick - 1)
         for batch in states:
             self._hand_on_state(batch)
-        for batch in odometry:
-            self._hand_on_odometry(batch)
-        self.log.info("caught up on %d state and %d odometry row(s) of %s before sim time %.3f s",
-                      sum(len(b.stamp_ns) for b in states), sum(len(b.stamp_ns) for b in odometry),
-                      self.keys.sim_history, gap.before_ns * 1e-9)
-        self._hand_on_backlog(gap)
+        gap.states_done, gap.state_rows = True, sum(len(b.stamp_ns) for b in states)
 
     def finish(self) -> None:
         """At stop, with a gap still not fetched: the rows that arrived meanwhile are handed
         on all the same (the gap left a hole, counted as missed), not lost with the process."""
         if self.gap is None:
             return
-        self.log.warning("stopping before the rows missed before sim time %.3f s were fetched: the %d batch(es) "
-                         "since are recorded after a hole", self.gap.before_ns * 1e-9, len(self.backlog))
+        self.log.warning("stopping before the %s missed before sim time %.3f s were fetched: the %d batch(es) "
+                         "since are recorded after a hole", "odometry rows" if self.gap.states_done else "rows",
+                         self.gap.before_ns * 1e-9, len(self.backlog))
         self._hand_on_backlog(self.gap)
 
     def _hand_on_backlog(self, gap: _Gap) -> None:
