@@ -26,7 +26,7 @@ from shared.contract.messages import JointStates, StateBatch
 from shared.mesh.bus import Bus
 from shared.mesh.session import build_config, free_port, open_session
 
-BATCH_ROWS = 30  # a state batch of 30 rows (the sim's default holds 60): the figures in docs/results.md are of this size
+BATCH_ROWS = 30  # rows of a state batch here (the sim's default holds 60): docs/results.md gives this size
 MESSAGE_POOL = 1000  # distinct messages a throughput run sends round
 MATCH_TIMEOUT_S = 10.0
 PACED_MESSAGES, PACED_PERIOD_S, PACED_PAIRS = 2000, 0.001, 2
