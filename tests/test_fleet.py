@@ -138,7 +138,8 @@ def test_a_robots_command_drives_only_that_robot_and_info_lists_both(world):
         sim.handle_pending()
     a, b = bus.last(A.ground_truth), bus.last(B.ground_truth)
     assert isinstance(a, GroundTruth) and a.x > 0.1
-    assert (b.x, b.y, b.theta) == pytest.approx(b_start, abs=1e-4)
+    assert (b.x, b.y) == pytest.approx(b_start[:2], abs=1e-4)
+    assert math.remainder(b.theta - b_start[2], math.tau) == pytest.approx(0.0, abs=1e-4)  # pi is -pi
     info = bus.query(B.sim_info)
     sim.handle_pending()
     reply = info.answer(SimInfo)

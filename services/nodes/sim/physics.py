@@ -6,10 +6,20 @@ wheel's mid-plane, so the effective track width is the joint separation and the 
 radius is the sphere radius, whatever the speed. A cylinder's contact manifold wanders
 across its face and the effective track width then drifts between runs. The caster is
 a frictionless sphere, so it carries load but no traction.
+
+An isotropic floor: the contacts are solved exactly (PyBullet's MLCP solver with Dantzig's
+method), not by its default iterative solver, which stops once its residual is below a
+threshold. Stopped early, the friction it leaves unsolved depends on how the robot's motion
+splits between the floor's two friction directions, which are world X and Y: a straight
+3.75 m leg slipped -30 urad in yaw along X and +432 urad at 45 degrees, and the open loop's
+heading walk compounded it lap after lap. Solved exactly, the same legs slip under 0.1 urad,
+and a tick of physics costs less than half as much (docs/results.md, "An isotropic floor";
+tests/test_floor.py).
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import functools
 import math
@@ -19,23 +29,32 @@ import tempfile
 from pathlib import Path
 
 
-def _import_pybullet_quietly():
-    """pybullet prints its build time on stderr at import: keep it out of our output."""
+@contextlib.contextmanager
+def _silenced(stream):
+    """What PyBullet's C code prints on `stream` (stdout or stderr) goes to /dev/null: its
+    build time at import, its solver's name when the solver is switched."""
     try:
-        fd = sys.stderr.fileno()
-    except (AttributeError, OSError, ValueError):  # no real stderr (e.g. captured)
-        import pybullet
-        return pybullet
-    sys.stderr.flush()
+        fd = stream.fileno()
+    except (AttributeError, OSError, ValueError):  # no real stream (e.g. captured)
+        yield
+        return
+    stream.flush()
     saved = os.dup(fd)
     try:
         with open(os.devnull, "wb") as devnull:
             os.dup2(devnull.fileno(), fd)
-            import pybullet
-            ctypes.CDLL(None).fflush(None)  # the C library buffers it: flush into /dev/null
+            try:
+                yield
+            finally:
+                ctypes.CDLL(None).fflush(None)  # the C library buffers it: flush into /dev/null
     finally:
         os.dup2(saved, fd)
         os.close(saved)
+
+
+def _import_pybullet_quietly():
+    with _silenced(sys.stderr):
+        import pybullet
     return pybullet
 
 
@@ -47,7 +66,10 @@ from shared.contract.course import BUMP_RADIUS, DEFAULT_WORLD, WORLDS  # noqa: E
 from shared.contract.messages import Box, FloorPatch  # noqa: E402
 from shared.contract.robot_model import robot_urdf  # noqa: E402
 
-SOLVER_ITERATIONS = 100
+SOLVER_ITERATIONS = 100  # the iterative solver's, for the constraints the exact one leaves to it
+# Constraint force mixing: the exact solver's systems are singular without a little (its
+# slips then came out as the iterative solver's); 1e-5 to 1e-8 gave the same poses.
+SOLVER_CFM = 1e-7
 
 
 class Physics:
@@ -69,11 +91,14 @@ class Physics:
         self.client = pybullet.connect(pybullet.GUI if gui else pybullet.DIRECT)
         self._p = _Bound(self.client)
         self._p.setAdditionalSearchPath(pybullet_data.getDataPath())
-        self._p.setPhysicsEngineParameter(
-            fixedTimeStep=self.dt,
-            numSolverIterations=SOLVER_ITERATIONS,
-            deterministicOverlappingPairs=1,
-        )
+        with _silenced(sys.stdout):  # "PyBullet: Constraint Solver: MLCP + Dantzig", "switched solver"
+            self._p.setPhysicsEngineParameter(
+                fixedTimeStep=self.dt,
+                numSolverIterations=SOLVER_ITERATIONS,
+                deterministicOverlappingPairs=1,
+                constraintSolverType=pybullet.CONSTRAINT_SOLVER_LCP_DANTZIG,
+                globalCFM=SOLVER_CFM,
+            )
         self._p.setGravity(0, 0, -9.81)
         self.plane = self._p.loadURDF("plane.urdf")
         self.boxes = WORLDS[world]
