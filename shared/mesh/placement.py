@@ -2,7 +2,7 @@
 other thread (its Zenoh threads, every other service) on the rest, the passive consumers
 at a lower priority.
 
-Why (../shared/research/performance-2.md, closed loop on 2 cores): the sim's main thread
+Why (measured in closed loop on 2 cores before this module; docs/results.md, "Placement"): the sim's main thread
 is the critical path (physics, then the promise it waits for), and on shared cores it
 competes with ~20 deliveries per control period; alone on a core it halved closed-loop
 wall time in 5 of 5 pairs. Pinning the whole sim process instead measured far worse (its

@@ -32,7 +32,7 @@ from services.nodes.ros2_bridge.service import BodyTwist, WheelRate
 from shared.contract import ros2_topics as ros
 from shared.mesh.bus import RequestError
 
-try:  # no wheel of tf2_msgs exists (../shared/research/ros2.md): /tf only where it is installed
+try:  # no wheel of tf2_msgs exists (docs/ros2.md): /tf only where it is installed
     from tf2_msgs.msg import TFMessage
 except ImportError:
     TFMessage = None
