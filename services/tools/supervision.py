@@ -205,8 +205,8 @@ def add_mesh_arguments(parser: argparse.ArgumentParser, *, realtime_default: flo
     parser.add_argument("--control-period", type=int, default=None, metavar="TICKS",
                         help="closed loop: ticks per control period, also its latency (the controller's flag)")
     parser.add_argument("--pacing", choices=("lockstep", "realtime"), default="lockstep",
-                        help="lockstep: every tick waits for controller and odometry (deterministic); "
-                             "realtime: the sim keeps its own pace")
+                        help="lockstep: time steps only as far as the controller (and a mission setting up) "
+                             "has promised, deterministic; realtime: the sim keeps its own pace")
     parser.add_argument("--realtime-factor", type=float, default=realtime_default,
                         help=f"sim seconds per wall second, an upper bound in lockstep; 0 = as fast as possible "
                              f"(default {realtime_default:g})")
